@@ -1,0 +1,142 @@
+"""The ``texrelief`` command.
+
+``texrelief render [SCENE.json] --out DIR`` renders every camera of a scene file
+(or, with no file, the built-in default: the ``stones`` preset, displaced, with
+its normal and AO maps, an orbit of 8 views at 256x256) and writes
+``DIR/rgb_NNNN.png`` and ``DIR/buffers.npz`` as SCENE.md says. Bad input gets
+one message naming the key or file and exit status 2; nothing half-written is
+left in DIR.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+EXIT_BAD_INPUT = 2
+
+DEFAULT_SCENE = {
+    "material": {"preset": "stones"},
+    "grid": 100,
+    "height_scale": 0.2,
+    "displace": True,
+    "normal": "map",
+    "ao": True,
+    "image": {"width": 256, "height": 256},
+}
+
+
+def default_scene_dict(views: int = 8, size: int = 256) -> dict:
+    """The built-in default scene: stones, displacement + normal map + AO, an orbit of ``views``."""
+    from .cameras import Cameras
+    cams = Cameras.orbit(views, elevation=40.0, distance=2.8, azimuth0=20.0, width=size, height=size)
+    d = json.loads(json.dumps(DEFAULT_SCENE))
+    d["cameras"] = [{k: [round(x, 6) for x in v] if isinstance(v, list) else round(v, 6)
+                     for k, v in cams.to_dict(i).items()} for i in range(views)]
+    d["image"] = {"width": size, "height": size}
+    return d
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="texrelief",
+        description="Batched relief-mapping renderer in PyTorch: Phong, height-map displacement, "
+                    "tangent-space normal mapping, ambient occlusion and parallax mapping "
+                    "(offset, offset_limited, steep, occlusion, relief) for many cameras at once. "
+                    "Conventions: SCENE.md.",
+        epilog="Exit status: 0 on success, 2 on bad input (the message names the key or file), 1 on other errors.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    r = sub.add_parser("render", help="render the cameras of a scene file (or the built-in default)",
+                       description="Render every camera of SCENE (JSON, see SCENE.md) into DIR: rgb_0000.png, ... "
+                                   "(8-bit RGB, one per camera, in file order) and buffers.npz (float32 rgb, mask, "
+                                   "depth, normal, uv, position, channels-last). With no SCENE, render the built-in "
+                                   "default (stones preset, displacement, normal map, AO, orbit of 8 views at "
+                                   "256x256) and also write contact_sheet.png and scene.json.")
+    r.add_argument("scene", nargs="?", help="scene file (JSON); omitted: the built-in default")
+    r.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files are replaced atomically)")
+    r.add_argument("--batch", type=int, default=None, metavar="N",
+                   help="views rendered at once (default: about 1M pixels per batch)")
+    r.add_argument("--device", default="cpu", help="torch device, e.g. cpu, cuda, cuda:1 (default cpu)")
+    r.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="compute precision")
+    r.add_argument("--contact-sheet", action="store_true", help="also write contact_sheet.png for a scene file")
+    r.add_argument("--threads", type=int, default=None, metavar="N", help="CPU threads for torch")
+    return p
+
+
+def main(argv=None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    from ._checks import TexreliefError
+    try:
+        if args.command == "render":
+            return _render(args)
+    except TexreliefError as e:
+        print(f"texrelief {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"texrelief {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _device(name: str):
+    import torch
+    from ._checks import TexreliefError
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise TexreliefError(f"--device: unknown device {name!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise TexreliefError(f"--device: {name} requested but CUDA is not available")
+    return dev
+
+
+def _render(args) -> int:
+    import torch
+
+    from ._checks import TexreliefError
+    from .output import atomic_dir, contact_sheet, write_png, write_result
+    from .render import render
+    from .scene import load_scene, scene_from_dict
+
+    if args.batch is not None and args.batch < 1:
+        raise TexreliefError(f"--batch: expected a positive number of views, got {args.batch}")
+    if args.threads is not None:
+        if args.threads < 1:
+            raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    device = _device(args.device)
+    dtype = getattr(torch, args.dtype)
+    if args.scene:
+        scene, cams = load_scene(args.scene, device=device, dtype=dtype)
+        d = None
+    else:
+        d = default_scene_dict()
+        scene, cams = scene_from_dict(d, device=device, dtype=dtype)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    res = render(scene, cams, batch_size=args.batch)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    dt = time.perf_counter() - t0
+    with atomic_dir(args.out) as tmp:
+        write_result(tmp, res)
+        if d is not None or args.contact_sheet:
+            rgb = res.rgb.permute(0, 2, 3, 1).cpu().double().numpy()
+            write_png(os.path.join(tmp, "contact_sheet.png"), contact_sheet(list(rgb)))
+        if d is not None:
+            with open(os.path.join(tmp, "scene.json"), "w") as f:
+                json.dump(d, f, indent=2)
+    n = len(cams)
+    print(f"rendered {n} views in {dt:.3f} s ({1000 * dt / n:.1f} ms/view)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""Parallax mapping on the flat surface (SCENE.md, "Parallax mapping").
+
+All functions take ``uv (B, H, W, 2)``, the tangent-space view vector
+``v_t (B, H, W, 3)`` (unit, from the point to the eye) and the wrap-padded
+height map, and return the shifted ``uv'`` (B, H, W, 2). The relief rises above
+the base plane: a relief of world height ``H`` seen along the ray meets the
+base shifted by ``H * v_t.xy / v_t.z`` world units, ``/ 2`` in uv.
+"""
+from __future__ import annotations
+
+import torch
+
+from .sampling import PaddedMap, sample
+
+MODES = ("none", "offset", "offset_limited", "steep", "occlusion", "relief")
+RELIEF_BISECTIONS = 8
+_MIN_VZ = 1e-6
+
+
+def tangent_view(eye: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+    """``v_t = (v.T, v.B, v.N)`` with T = +x, B = -z, N = +y; ``v = normalize(eye - p)``.
+
+    Args:
+        eye: ``(B, 3)`` camera positions; position: ``(B, H, W, 3)`` world points.
+    """
+    v = torch.nn.functional.normalize(eye[:, None, None, :] - position, dim=-1, eps=1e-20)
+    return torch.stack([v[..., 0], -v[..., 2], v[..., 1]], -1)
+
+
+def _per_height(v_t: torch.Tensor) -> torch.Tensor:
+    """uv shift per unit of world height: ``v_t.xy / (2 v_t.z)`` (v_z kept away from 0)."""
+    vz = v_t[..., 2:3]
+    vz = torch.where(vz.abs() < _MIN_VZ, torch.full_like(vz, _MIN_VZ) * torch.where(vz < 0, -1.0, 1.0), vz)
+    return v_t[..., :2] / (2 * vz)
+
+
+def offset(uv, v_t, height: PaddedMap, scale: float, divide: bool = True) -> torch.Tensor:
+    """Report eq. 7: ``uv + s h(uv) v_t.xy / (2 v_t.z)``; ``divide=False`` drops the ``/ v_t.z``."""
+    h = sample(height, uv)  # (B, H, W, 1)
+    d = _per_height(v_t) if divide else v_t[..., :2] / 2
+    return uv + scale * h * d
+
+
+def march(uv, v_t, height: PaddedMap, scale: float, layers: int, refine: str = "none") -> torch.Tensor:
+    """Steep (``refine='none'``), occlusion (``'linear'``) and relief (``'bisect'``) parallax.
+
+    The ray is sampled at heights ``H_k = s (1 - k / n)``, k = 0..n, at
+    ``uv_k = uv + H_k d`` with ``d = v_t.xy / (2 v_t.z)``; the first k where
+    ``H_k <= s h(uv_k)`` is the hit (k = n, the base, always hits; a hit at
+    k = 0 is kept as is). Fixed-count masked iterations keep the batch vectorised.
+    """
+    d = _per_height(v_t)
+    n = int(layers)
+    found = torch.zeros(uv.shape[:-1] + (1,), dtype=torch.bool, device=uv.device)
+    h_hit = torch.zeros(uv.shape[:-1] + (1,), dtype=uv.dtype, device=uv.device)  # ray height H_k at the hit
+    gap_prev = torch.zeros_like(h_hit)          # H_{k-1} - s h(uv_{k-1})
+    gap_at_prev = torch.zeros_like(h_hit)       # recorded at the hit: the gap above
+    gap_at_hit = torch.zeros_like(h_hit)        # recorded at the hit: the gap below (<= 0)
+    first = torch.zeros_like(found)             # the hit is at k = 0
+    for k in range(n + 1):
+        hk = scale * (1.0 - k / n)
+        surf = scale * sample(height, uv + hk * d)
+        gap = hk - surf
+        hit = (gap <= 0) if k < n else torch.ones_like(found)
+        new = hit & ~found
+        h_hit = torch.where(new, torch.full_like(h_hit, hk), h_hit)
+        gap_at_prev = torch.where(new, gap_prev, gap_at_prev)
+        gap_at_hit = torch.where(new, gap, gap_at_hit)
+        if k == 0:
+            first = new
+        found = found | hit
+        gap_prev = gap
+        if k % 8 == 7 and bool(found.all()):
+            break
+    if refine == "none":
+        return uv + h_hit * d
+    step = scale / n
+    h_above = h_hit + step
+    if refine == "linear":
+        denom = gap_at_prev - gap_at_hit
+        t = torch.where(denom > 0, gap_at_prev / torch.where(denom > 0, denom, torch.ones_like(denom)),
+                        torch.ones_like(denom))
+        hstar = h_above + t * (h_hit - h_above)
+    elif refine == "bisect":
+        lo, hi = h_above, h_hit  # lo above the surface, hi on or below it
+        for _ in range(RELIEF_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            below = mid <= scale * sample(height, uv + mid * d)
+            hi = torch.where(below, mid, hi)
+            lo = torch.where(below, lo, mid)
+        hstar = 0.5 * (lo + hi)
+    else:
+        raise ValueError(f"march(): unknown refine {refine!r}")
+    hstar = torch.where(first, h_hit, hstar)
+    return uv + hstar * d
+
+
+def parallax_uv(mode: str, uv, v_t, height: PaddedMap, scale: float, layers: int = 32) -> torch.Tensor:
+    """Dispatch on the SCENE.md ``parallax.mode``."""
+    if mode == "none":
+        return uv
+    if mode == "offset":
+        return offset(uv, v_t, height, scale, divide=True)
+    if mode == "offset_limited":
+        return offset(uv, v_t, height, scale, divide=False)
+    if mode == "steep":
+        return march(uv, v_t, height, scale, layers, "none")
+    if mode == "occlusion":
+        return march(uv, v_t, height, scale, layers, "linear")
+    if mode == "relief":
+        return march(uv, v_t, height, scale, layers, "bisect")
+    raise ValueError(f"parallax mode: expected one of {', '.join(MODES)}, got {mode!r}")
+
+
+def inside_unit_square(uv: torch.Tensor) -> torch.Tensor:
+    """``(B, H, W)`` bool: ``uv'`` lies in [0, 1]^2 (kept by ``discard``)."""
+    return ((uv >= 0) & (uv <= 1)).all(-1)

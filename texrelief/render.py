@@ -1,0 +1,213 @@
+"""The render entry point: the chain of the stages, in chunks of views.
+
+grid (displace) -> rasterize -> G-buffer -> parallax (+ discard) -> maps ->
+shading normal -> Phong. See SCENE.md for every convention.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+
+from ._checks import TexreliefError
+from .cameras import Cameras
+from .gbuffer import GBuffer, grid_gbuffer
+from .grid import Heightfield, block_triangles_clip, make_heightfield, vertex_normals
+from .parallax import inside_unit_square, parallax_uv, tangent_view
+from .raster import new_zbuffer, rasterize_clip, resolve
+from .sampling import PaddedMap, prepare, sample
+from .scene import Scene
+from .shading import decode_normal, phong, shading_normal
+
+#: pixels (views x H x W) shaded at once when ``batch_size`` is not given
+PIXELS_PER_CHUNK = 1 << 20
+#: triangle-views projected at once by the rasterizer
+TRIANGLES_PER_BLOCK = 1 << 19
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """The outputs of :func:`render` for B views (SCENE.md, "Buffers").
+
+    Attributes:
+        rgb: ``(B, 3, H, W)`` shaded colour in [0, 1]; the background where not drawn.
+        mask: ``(B, H, W)`` bool, the surface is drawn (after parallax discard).
+        depth: ``(B, H, W)`` eye-space distance along the viewing axis; 0 where not drawn.
+        position: ``(B, 3, H, W)`` world point drawn; 0 where not drawn.
+        normal: ``(B, 3, H, W)`` world shading normal; 0 where not drawn.
+        uv: ``(B, 2, H, W)`` texture coordinates used to fetch the maps (uv'); 0 where not drawn.
+        albedo: ``(B, 3, H, W)`` albedo fetched at uv; 0 where not drawn.
+        ao: ``(B, H, W)`` ambient occlusion used on the ambient term (1 when AO is off); 0 where not drawn.
+        gbuffer: the raw :class:`~texrelief.gbuffer.GBuffer` (before parallax), channels-last.
+    """
+
+    rgb: torch.Tensor
+    mask: torch.Tensor
+    depth: torch.Tensor
+    position: torch.Tensor
+    normal: torch.Tensor
+    uv: torch.Tensor
+    albedo: torch.Tensor
+    ao: torch.Tensor
+    gbuffer: GBuffer | None = None
+
+    def __len__(self) -> int:
+        return self.rgb.shape[0]
+
+    def numpy_buffers(self) -> dict:
+        """The page's ``buffers.npz`` arrays: float32, channels-last ``(B, H, W, C)``."""
+        def hwc(t):
+            return t.permute(0, 2, 3, 1).detach().to("cpu", torch.float32).numpy()
+        return {"rgb": hwc(self.rgb), "mask": self.mask.detach().cpu().numpy().astype("float32"),
+                "depth": self.depth.detach().to("cpu", torch.float32).numpy(), "normal": hwc(self.normal),
+                "uv": hwc(self.uv), "position": hwc(self.position)}
+
+
+@contextlib.contextmanager
+def _flush_denormals():
+    old = torch.get_num_threads()  # noqa: F841 - documents that nothing else is changed
+    prev = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if prev:
+            torch.set_flush_denormal(False)
+
+
+class _Prepared:
+    """Per-render state shared by every chunk: padded maps, heightfield, vertex normals."""
+
+    def __init__(self, scene: Scene, device, dtype):
+        mat = scene.material.to(device=device, dtype=dtype)
+        self.m = mat.batch_size
+        self.albedo = prepare(mat.albedo)
+        self.height = prepare(mat.height)
+        self.normal = prepare(mat.normal) if scene.normal == "map" else None
+        self.ao = prepare(mat.ao) if scene.ao else None
+        self.flip_green = mat.flip_green
+        displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given
+        self.hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype)
+        self.vnormals = vertex_normals(self.hf) if (displaced and scene.normal == "geometry") else None
+
+
+def _take(pm: PaddedMap | None, sl: slice):
+    if pm is None or pm.data.shape[0] == 1:
+        return pm
+    return PaddedMap(pm.data[sl], pm.h, pm.w)
+
+
+def rasterize_grid(hf: Heightfield, cameras: Cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK):
+    """Z-buffer the grid for every camera -> ``(tri_id, mask)``, each ``(B, H, W)``.
+
+    The grid is streamed in blocks of quad rows, so memory is bounded by the
+    block and the image, whatever the grid size.
+    """
+    b, h, w = len(cameras), cameras.height, cameras.width
+    mats = cameras.full_matrix().to(hf.y.dtype)
+    zbuf = new_zbuffer(b, h, w, hf.y.device)
+    n = hf.n
+    rows = max(1, triangles_per_block // max(1, 2 * n * b))
+    for r0 in range(0, n, rows):
+        r1 = min(n, r0 + rows)
+        tri = block_triangles_clip(hf, mats, r0, r1)
+        rasterize_clip(tri, h, w, zbuf, id_offset=2 * r0 * n)
+    return resolve(zbuf, b, h, w)
+
+
+def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: int | None = None,
+           keep_gbuffer: bool = False, progress=None) -> RenderResult:
+    """Render every camera of ``cameras`` of ``scene``.
+
+    Args:
+        scene: the :class:`~texrelief.scene.Scene` (its material's device and dtype by default).
+        cameras: B views; the material must have 1 or B elements.
+        device, dtype: override the material's.
+        batch_size: views rendered at once (default: about 1M pixels per chunk).
+        keep_gbuffer: also return the raw G-buffer.
+        progress: optional callable ``progress(done_views, total_views)``.
+
+    Returns:
+        A :class:`RenderResult` on the scene's device and dtype.
+
+    Example:
+        >>> from texrelief import Scene, Cameras, Material
+        >>> scene = Scene(material=Material.neutral(), grid=4)
+        >>> render(scene, Cameras.orbit(2, width=16, height=12)).rgb.shape
+        torch.Size([2, 3, 12, 16])
+    """
+    if not isinstance(scene, Scene):
+        raise TexreliefError(f"render(): scene must be a Scene, got {type(scene).__name__}")
+    if not isinstance(cameras, Cameras):
+        raise TexreliefError(f"render(): cameras must be a Cameras, got {type(cameras).__name__}")
+    device = torch.device(device) if device is not None else scene.material.device
+    dtype = dtype or scene.material.dtype
+    if not dtype.is_floating_point:
+        raise TexreliefError(f"render(): dtype must be floating point, got {dtype}")
+    b = len(cameras)
+    m = scene.material.batch_size
+    if m not in (1, b):
+        raise TexreliefError(f"render(): cameras has {b} views but material has {m} (expected 1 or {b})")
+    cameras = cameras.to(device=device, dtype=dtype)
+    hw = cameras.height * cameras.width
+    if batch_size is None:
+        batch_size = max(1, PIXELS_PER_CHUNK // hw)
+    if batch_size < 1:
+        raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
+    with _flush_denormals():
+        prep = _Prepared(scene, device, dtype)
+        parts = []
+        for s0 in range(0, b, batch_size):
+            sl = slice(s0, min(b, s0 + batch_size))
+            parts.append(_render_chunk(scene, prep, cameras[sl], sl, keep_gbuffer))
+            if progress is not None:
+                progress(sl.stop, b)
+    if len(parts) == 1:
+        return parts[0]
+    fields = {}
+    for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
+        fields[f] = torch.cat([getattr(p, f) for p in parts], 0)
+    gb = None
+    if keep_gbuffer:
+        gb = GBuffer(**{k: torch.cat([getattr(p.gbuffer, k) for p in parts], 0) for k in GBuffer.__dataclass_fields__})
+    return RenderResult(**fields, gbuffer=gb)
+
+
+def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool) -> RenderResult:
+    hf = prep.hf
+    if hf.y.shape[0] > 1:
+        hf = Heightfield(hf.n, hf.y[sl])
+    vn = prep.vnormals[sl] if (prep.vnormals is not None and prep.vnormals.shape[0] > 1) else prep.vnormals
+    tri_id, mask = rasterize_grid(hf, cams)
+    gb = grid_gbuffer(hf, vn, tri_id, mask, cams.full_matrix())
+    return shade(scene, prep, cams, gb, sl, keep_gbuffer)
+
+
+def shade(scene: Scene, prep: _Prepared, cams: Cameras, gb: GBuffer, sl: slice, keep_gbuffer: bool) -> RenderResult:
+    """Deferred shading of one chunk of views from its G-buffer."""
+    mask = gb.mask
+    uv = gb.uv
+    mode = scene.parallax.mode
+    if mode != "none":
+        v_t = tangent_view(cams.eye, gb.position)
+        uv = parallax_uv(mode, uv, v_t, _take(prep.height, sl), scene.height_scale, scene.parallax.layers)
+        if scene.parallax.discard:
+            mask = mask & inside_unit_square(uv)
+    albedo = sample(_take(prep.albedo, sl), uv)
+    tn = decode_normal(sample(_take(prep.normal, sl), uv), prep.flip_green) if prep.normal is not None else None
+    ao = sample(_take(prep.ao, sl), uv) if prep.ao is not None else torch.ones_like(albedo[..., :1])
+    n = shading_normal(scene.normal, gb.normal, tn)
+    ph = scene.phong
+    rgb = phong(gb.position, n, albedo, cams.eye, [lt.as_shading() for lt in scene.lights], ph.ka, ph.kd, ph.ks,
+                ph.shininess, ao=ao, model=ph.model)
+    m = mask[..., None]
+    bg = torch.tensor(scene.background, dtype=rgb.dtype, device=rgb.device)
+    rgb = torch.where(m, rgb, bg.expand_as(rgb))
+
+    def chw(t):
+        return torch.where(m, t, torch.zeros_like(t)).permute(0, 3, 1, 2)
+
+    zero = torch.zeros_like(gb.depth)
+    return RenderResult(rgb=rgb.permute(0, 3, 1, 2), mask=mask, depth=torch.where(mask, gb.depth, zero),
+                        position=chw(gb.position), normal=chw(n), uv=chw(uv), albedo=chw(albedo),
+                        ao=torch.where(mask, ao[..., 0], zero), gbuffer=gb if keep_gbuffer else None)

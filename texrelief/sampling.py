@@ -1,0 +1,76 @@
+"""Map sampling: bilinear, wrap = repeat, texel centres at (j + 0.5) / W (SCENE.md).
+
+``torch.nn.functional.grid_sample`` has no repeat padding, so a map is padded
+once by one texel of wrap on each side (:func:`prepare`) and the uv is reduced
+modulo 1 before the lookup: the bilinear footprint then never leaves the padded
+map and a lookup on the border blends the first and last texel, as GL_REPEAT
+does. Maps are ``(M, C, h, w)``; uv grids are channels-last ``(B, ..., 2)``.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+
+class PaddedMap(NamedTuple):
+    """A map ready for :func:`sample`: ``data (M, C, h + 2, w + 2)`` wrap-padded."""
+
+    data: torch.Tensor
+    h: int
+    w: int
+
+    @property
+    def channels(self) -> int:
+        return self.data.shape[1]
+
+
+def prepare(tex: torch.Tensor) -> PaddedMap:
+    """Pad ``tex (M, C, h, w)`` by one texel of wrap on every side."""
+    h, w = tex.shape[-2:]
+    # circular padding needs size >= pad: a 1-texel map repeats itself
+    data = tex.repeat(1, 1, 3, 3)[..., h - 1:2 * h + 1, w - 1:2 * w + 1] if min(h, w) < 2 else \
+        F.pad(tex, (1, 1, 1, 1), mode="circular")
+    return PaddedMap(data.contiguous(), h, w)
+
+
+def uv_to_grid(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """grid_sample coordinates (align_corners=False) of ``uv`` in a wrap-padded h x w map."""
+    u = uv[..., 0]
+    v = uv[..., 1]
+    u = u - torch.floor(u)
+    v = v - torch.floor(v)
+    # texel coordinate in the padded map: column x = u*w - 0.5 + 1, row y = (1 - v)*h - 0.5 + 1;
+    # grid_sample (align_corners=False) reads coordinate g at texel ((g + 1) * size - 1) / 2
+    gx = (u * w + 1) * (2.0 / (w + 2)) - 1
+    gy = ((1 - v) * h + 1) * (2.0 / (h + 2)) - 1
+    return torch.stack([gx, gy], -1)
+
+
+def sample(pm: PaddedMap, uv: torch.Tensor) -> torch.Tensor:
+    """Sample ``pm`` at ``uv (B, H, W, 2)`` -> ``(B, H, W, C)``.
+
+    The map batch M must be 1 (shared, expanded without copy) or B.
+
+    Example:
+        >>> pm = prepare(torch.rand(1, 3, 5, 7))
+        >>> sample(pm, torch.rand(2, 4, 6, 2)).shape
+        torch.Size([2, 4, 6, 3])
+    """
+    b = uv.shape[0]
+    data = pm.data
+    if data.shape[0] != b:
+        if data.shape[0] != 1:
+            raise ValueError(f"sample(): map has {data.shape[0]} elements but uv has {b} (expected 1 or {b})")
+        data = data.expand(b, -1, -1, -1)
+    if data.dtype != uv.dtype:
+        data = data.to(uv.dtype)
+    grid = uv_to_grid(uv, pm.h, pm.w)
+    out = F.grid_sample(data, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out.permute(0, 2, 3, 1)
+
+
+def sample_map(tex: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """:func:`sample` on an unpadded map ``(M, C, h, w)``."""
+    return sample(prepare(tex), uv)

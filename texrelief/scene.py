@@ -1,0 +1,305 @@
+"""Scene settings (dataclasses with the SCENE.md defaults) and the JSON scene file.
+
+:func:`load_scene` / :func:`scene_from_dict` read the page's scene file and
+validate every key: an error names the key (``cameras[1].fov_y``) or the file,
+and says what was expected and what was got.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from ._checks import (SceneError, TexreliefError, check_bool, check_choice, check_int, check_keys, check_range,
+                      check_vec)
+from .cameras import Cameras
+from .materials import Material
+from .parallax import MODES as PARALLAX_MODES
+from .shading import NORMAL_MODES
+
+PHONG_MODELS = ("phong", "blinn")
+LIGHT_TYPES = ("point", "directional")
+
+
+@dataclass(frozen=True)
+class Phong:
+    """Phong constants (report eq. 1-4): ``ka`` ambient, ``kd`` diffuse, ``ks`` specular,
+    ``shininess`` e_s (0 gives I_s = K_s), ``model`` ``phong`` (r . v) or ``blinn`` (n . h)."""
+
+    ka: float = 0.2
+    kd: float = 0.8
+    ks: float = 0.6
+    shininess: float = 256.0
+    model: str = "phong"
+
+
+@dataclass(frozen=True)
+class Light:
+    """A light of colour ``color`` (multiplies I_d and I_s). ``type`` ``point`` uses
+    ``position``; ``directional`` uses ``direction`` (the way the light travels)."""
+
+    position: tuple = (0.0, 2.0, 0.0)
+    color: tuple = (1.0, 1.0, 1.0)
+    type: str = "point"
+    direction: tuple = (0.0, -1.0, 0.0)
+
+    def as_shading(self):
+        return (self.type, self.position if self.type == "point" else self.direction, self.color)
+
+
+@dataclass(frozen=True)
+class Parallax:
+    """``mode`` one of none, offset, offset_limited, steep, occlusion, relief; ``layers``
+    the ray samples of the marching modes; ``discard`` drops pixels whose uv' leaves [0, 1]^2."""
+
+    mode: str = "none"
+    layers: int = 32
+    discard: bool = True
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything of a render but the cameras (SCENE.md).
+
+    Attributes:
+        material: the maps (neutral by default).
+        grid: quads per side of the surface (default 100).
+        height_scale: world height of h = 1 (default 0.2).
+        displace: move the grid by the height map; None = the page's default
+            (true without parallax, false with it). Both together is an error.
+        normal: shading normal mode, flat / geometry / map.
+        ao: multiply the ambient term by the AO map.
+        parallax: :class:`Parallax` settings.
+        lights: one or more :class:`Light` (default one point light at (0, 2, 0)).
+        phong: :class:`Phong` constants.
+        background: RGB where nothing is drawn.
+    """
+
+    material: Material = field(default_factory=Material.neutral)
+    grid: int = 100
+    height_scale: float = 0.2
+    displace: bool | None = None
+    normal: str = "map"
+    ao: bool = True
+    parallax: Parallax = field(default_factory=Parallax)
+    lights: tuple = (Light(),)
+    phong: Phong = field(default_factory=Phong)
+    background: tuple = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        check_int(self.grid, "grid", lo=1, hi=1 << 15)
+        check_range(self.height_scale, "height_scale")
+        check_choice(self.normal, "normal", NORMAL_MODES)
+        check_choice(self.parallax.mode, "parallax.mode", PARALLAX_MODES)
+        check_int(self.parallax.layers, "parallax.layers", lo=1, hi=4096)
+        if self.displace and self.parallax.mode != "none":
+            raise SceneError(f"displace: true cannot be combined with parallax.mode '{self.parallax.mode}' "
+                             "(parallax works on the flat surface; set displace to false or parallax.mode to none)")
+        check_range(self.phong.ka, "phong.ka", 0)
+        check_range(self.phong.kd, "phong.kd", 0)
+        check_range(self.phong.ks, "phong.ks", 0)
+        check_range(self.phong.shininess, "phong.shininess", 0)
+        check_choice(self.phong.model, "phong.model", PHONG_MODELS)
+        if not self.lights:
+            raise SceneError("lights: expected at least one light")
+        for i, lt in enumerate(self.lights):
+            check_choice(lt.type, f"lights[{i}].type", LIGHT_TYPES)
+            check_vec(list(lt.color), f"lights[{i}].color")
+            check_vec(list(lt.position), f"lights[{i}].position")
+            d = check_vec(list(lt.direction), f"lights[{i}].direction")
+            if lt.type == "directional" and not any(d):
+                raise SceneError(f"lights[{i}].direction: must not be zero")
+        check_vec(list(self.background), "image.background")
+
+    @property
+    def displaced(self) -> bool:
+        """Whether the geometry is displaced (the page's default resolved)."""
+        return (self.parallax.mode == "none") if self.displace is None else bool(self.displace)
+
+
+# ----------------------------------------------------------------------------- scene file
+
+TOP_KEYS = ("material", "grid", "height_scale", "displace", "normal", "ao", "parallax", "light", "lights",
+            "phong", "cameras", "image")
+MATERIAL_KEYS = ("albedo", "height", "normal", "ao", "flip_green", "preset", "size")
+CAMERA_KEYS = ("eye", "target", "up", "fov_y")
+IMAGE_KEYS = ("width", "height", "background")
+
+
+def load_scene(path, device=None, dtype=torch.float32, material: Material | None = None):
+    """Read a SCENE.md scene file -> ``(Scene, Cameras)``; errors name the file and key."""
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such scene file") from None
+    except IsADirectoryError:
+        raise SceneError(f"{path}: is a folder, not a scene file") from None
+    except OSError as e:
+        raise SceneError(f"{path}: cannot be read ({e.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+        d = json.loads(text, parse_constant=_reject_constant)
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{path}: not a JSON scene file (not UTF-8 text at byte {e.start})") from None
+    except json.JSONDecodeError as e:
+        raise SceneError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
+    except ValueError as e:
+        raise SceneError(f"{path}: {e}") from None
+    try:
+        return scene_from_dict(d, base_dir=os.path.dirname(os.path.abspath(path)), device=device, dtype=dtype,
+                               material=material)
+    except TexreliefError as e:
+        raise type(e)(f"{path}: {e}") from None
+
+
+def _reject_constant(name):
+    raise ValueError(f"non-finite number {name} is not allowed")
+
+
+def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, material: Material | None = None):
+    """Build ``(Scene, Cameras)`` from a scene dict in the page's format.
+
+    ``material`` (a :class:`Material`) replaces the dict's ``material`` key.
+
+    Example:
+        >>> scene, cams = scene_from_dict({"grid": 4, "image": {"width": 8, "height": 6}})
+        >>> scene.grid, len(cams), (cams.width, cams.height)
+        (4, 1, (8, 6))
+    """
+    check_keys(d, "", TOP_KEYS)
+    base_dir = base_dir or os.getcwd()
+    if material is None:
+        material = material_from_dict(d.get("material", {}), base_dir, device, dtype)
+    grid = check_int(d.get("grid", 100), "grid", lo=1, hi=1 << 15)
+    height_scale = check_range(d.get("height_scale", 0.2), "height_scale")
+    displace = d.get("displace", None)
+    if displace is not None:
+        displace = check_bool(displace, "displace")
+    normal = check_choice(d.get("normal", "map"), "normal", NORMAL_MODES)
+    ao = check_bool(d.get("ao", True), "ao")
+    p = check_keys(d.get("parallax", {}), "parallax", ("mode", "layers", "discard"))
+    parallax = Parallax(mode=check_choice(p.get("mode", "none"), "parallax.mode", PARALLAX_MODES),
+                        layers=check_int(p.get("layers", 32), "parallax.layers", lo=1, hi=4096),
+                        discard=check_bool(p.get("discard", True), "parallax.discard"))
+    if "light" in d and "lights" in d:
+        raise SceneError("light and lights: give one or the other (lights replaces light)")
+    if "lights" in d:
+        if not isinstance(d["lights"], list) or not d["lights"]:
+            raise SceneError(f"lights: expected a non-empty list of lights, got {d['lights']!r}")
+        lights = tuple(_light(x, f"lights[{i}]", allow_type=True) for i, x in enumerate(d["lights"]))
+    else:
+        lights = (_light(d.get("light", {}), "light", allow_type=False),)
+    ph = check_keys(d.get("phong", {}), "phong", ("ka", "kd", "ks", "shininess", "model"))
+    phong = Phong(ka=check_range(ph.get("ka", 0.2), "phong.ka", 0), kd=check_range(ph.get("kd", 0.8), "phong.kd", 0),
+                  ks=check_range(ph.get("ks", 0.6), "phong.ks", 0),
+                  shininess=check_range(ph.get("shininess", 256), "phong.shininess", 0),
+                  model=check_choice(ph.get("model", "phong"), "phong.model", PHONG_MODELS))
+    im = check_keys(d.get("image", {}), "image", IMAGE_KEYS)
+    width = check_int(im.get("width", 256), "image.width", lo=1, hi=1 << 15)
+    height = check_int(im.get("height", 256), "image.height", lo=1, hi=1 << 15)
+    background = check_vec(im.get("background", [0, 0, 0]), "image.background")
+    scene = Scene(material=material, grid=grid, height_scale=height_scale, displace=displace, normal=normal, ao=ao,
+                  parallax=parallax, lights=lights, phong=phong, background=background)
+    cams = d.get("cameras", [{"eye": [0, 1.5, 2.0]}])
+    if not isinstance(cams, list) or not cams:
+        raise SceneError(f"cameras: expected a non-empty list of cameras, got {cams!r}")
+    eyes, targets, ups, fovs = [], [], [], []
+    for i, c in enumerate(cams):
+        where = f"cameras[{i}]"
+        check_keys(c, where, CAMERA_KEYS)
+        if "eye" not in c:
+            raise SceneError(f"{where}.eye: missing (a camera needs its eye position)")
+        eyes.append(check_vec(c["eye"], f"{where}.eye"))
+        targets.append(check_vec(c.get("target", [0, 0, 0]), f"{where}.target"))
+        ups.append(check_vec(c.get("up", [0, 1, 0]), f"{where}.up"))
+        fovs.append(check_range(c.get("fov_y", 45), f"{where}.fov_y", 0, 180, lo_open=True, hi_open=True))
+        _check_view(eyes[-1], targets[-1], ups[-1], where)
+    cameras = Cameras.look_at(eyes, targets, ups, fovs, width, height, device=device, dtype=dtype)
+    if material.batch_size not in (1, len(cameras)):
+        raise SceneError(f"material has {material.batch_size} elements but cameras has {len(cameras)} views "
+                         f"(expected 1 or {len(cameras)})")
+    return scene, cameras
+
+
+def _check_view(eye, target, up, where):
+    f = [t - e for t, e in zip(target, eye)]
+    fl = sum(x * x for x in f) ** 0.5
+    if fl <= 1e-12:
+        raise SceneError(f"{where}: eye {list(eye)} equals target {list(target)}")
+    cr = [f[1] * up[2] - f[2] * up[1], f[2] * up[0] - f[0] * up[2], f[0] * up[1] - f[1] * up[0]]
+    ul = sum(x * x for x in up) ** 0.5
+    if ul <= 1e-12 or sum(x * x for x in cr) ** 0.5 <= 1e-9 * fl * ul:
+        raise SceneError(f"{where}.up: {list(up)} is parallel to the view direction {f} (or zero)")
+
+
+def _light(x, where, allow_type):
+    keys = ("type", "position", "direction", "color") if allow_type else ("position", "color")
+    check_keys(x, where, keys)
+    kind = check_choice(x.get("type", "point"), f"{where}.type", LIGHT_TYPES)
+    color = check_vec(x.get("color", [1, 1, 1]), f"{where}.color")
+    if kind == "point":
+        if "direction" in x:
+            raise SceneError(f"{where}.direction: a point light takes a position, not a direction")
+        return Light(position=check_vec(x.get("position", [0, 2, 0]), f"{where}.position"), color=color)
+    if "position" in x:
+        raise SceneError(f"{where}.position: a directional light takes a direction, not a position")
+    if "direction" not in x:
+        raise SceneError(f"{where}.direction: missing (a directional light needs its direction)")
+    dvec = check_vec(x["direction"], f"{where}.direction")
+    if not any(dvec):
+        raise SceneError(f"{where}.direction: must not be zero")
+    return Light(type="directional", direction=dvec, color=color)
+
+
+def material_from_dict(m: Any, base_dir, device=None, dtype=torch.float32) -> Material:
+    """The ``material`` key: map paths (relative to ``base_dir``) or ``{"preset": NAME}``."""
+    check_keys(m, "material", MATERIAL_KEYS)
+    if "preset" in m:
+        extra = [k for k in m if k not in ("preset", "size")]
+        if extra:
+            raise SceneError(f"material.{extra[0]}: not allowed with material.preset")
+        if not isinstance(m["preset"], str):
+            raise SceneError(f"material.preset: expected a preset name, got {m['preset']!r}")
+        size = check_int(m["size"], "material.size", lo=8, hi=8192) if "size" in m else None
+        from .presets import PRESETS
+        check_choice(m["preset"], "material.preset", PRESETS)
+        return Material.preset(m["preset"], size=size, device=device, dtype=dtype)
+    if "size" in m:
+        raise SceneError("material.size: only allowed with material.preset")
+    paths = {}
+    for k in ("albedo", "height", "normal", "ao"):
+        if k in m:
+            if not isinstance(m[k], str) or not m[k]:
+                raise SceneError(f"material.{k}: expected an image file path, got {m[k]!r}")
+            paths[k] = os.path.join(base_dir, m[k])
+    flip = check_bool(m.get("flip_green", False), "material.flip_green")
+    return Material.load(**paths, flip_green=flip, device=device, dtype=dtype)
+
+
+def scene_to_dict(scene: Scene, cameras: Cameras, material: dict | None = None) -> dict:
+    """A scene-file dict that re-renders ``scene`` with ``cameras`` (``material`` as given)."""
+    d: dict = {}
+    if material is not None:
+        d["material"] = material
+    d.update({"grid": scene.grid, "height_scale": scene.height_scale, "displace": scene.displaced,
+              "normal": scene.normal, "ao": scene.ao,
+              "parallax": {"mode": scene.parallax.mode, "layers": scene.parallax.layers,
+                           "discard": scene.parallax.discard}})
+    if len(scene.lights) == 1 and scene.lights[0].type == "point":
+        d["light"] = {"position": list(scene.lights[0].position), "color": list(scene.lights[0].color)}
+    else:
+        d["lights"] = [({"type": "point", "position": list(lt.position)} if lt.type == "point" else
+                        {"type": "directional", "direction": list(lt.direction)}) | {"color": list(lt.color)}
+                       for lt in scene.lights]
+    d["phong"] = {"ka": scene.phong.ka, "kd": scene.phong.kd, "ks": scene.phong.ks,
+                  "shininess": scene.phong.shininess}
+    if scene.phong.model != "phong":
+        d["phong"]["model"] = scene.phong.model
+    d["cameras"] = [cameras.to_dict(i) for i in range(len(cameras))]
+    d["image"] = {"width": cameras.width, "height": cameras.height, "background": list(scene.background)}
+    return d

@@ -1,0 +1,97 @@
+"""Shading normal and Phong illumination (SCENE.md, "Shading normal", "Lighting").
+
+Channels-last tensors throughout: points and normals ``(B, H, W, 3)``.
+"""
+from __future__ import annotations
+
+import torch
+
+NORMAL_MODES = ("flat", "geometry", "map")
+
+
+def tbn_to_world(n_t: torch.Tensor) -> torch.Tensor:
+    """``n_t.x T + n_t.y B + n_t.z N`` with the flat frame T = +x, B = -z, N = +y."""
+    return torch.stack([n_t[..., 0], n_t[..., 2], -n_t[..., 1]], -1)
+
+
+def shading_normal(mode: str, geometry_normal: torch.Tensor, tangent_normal: torch.Tensor | None) -> torch.Tensor:
+    """The world shading normal ``(B, H, W, 3)``.
+
+    Args:
+        mode: ``flat`` (+y everywhere), ``geometry`` (interpolated vertex normals)
+            or ``map`` (tangent normal through the flat TBN frame).
+        geometry_normal: ``(B, H, W, 3)`` from the G-buffer.
+        tangent_normal: ``(B, H, W, 3)`` sampled *encoded* normal map (needed for ``map``).
+    """
+    if mode == "flat":
+        n = torch.zeros_like(geometry_normal)
+        n[..., 1] = 1
+        return n
+    if mode == "geometry":
+        return geometry_normal
+    if mode == "map":
+        return torch.nn.functional.normalize(tbn_to_world(tangent_normal), dim=-1, eps=1e-12)
+    raise ValueError(f"normal: expected one of {', '.join(NORMAL_MODES)}, got {mode!r}")
+
+
+def decode_normal(rgb: torch.Tensor, flip_green: bool = False) -> torch.Tensor:
+    """Tangent normal from a sampled map: ``normalize(2 rgb - 1)`` (green negated for DirectX maps)."""
+    n = rgb * 2 - 1
+    if flip_green:
+        n = torch.stack([n[..., 0], -n[..., 1], n[..., 2]], -1)
+    return torch.nn.functional.normalize(n, dim=-1, eps=1e-12)
+
+
+def _power(x: torch.Tensor, e) -> torch.Tensor:
+    """``x ** e`` for x in [0, 1], without the denormal slow path of ``pow``.
+
+    Where the result would be below 1e-12 (x < 1e-12 ** (1 / e)) it is set to 0,
+    so ``pow`` never produces denormals (5-25x slower on CPUs); the error is
+    below 1e-12. ``e = 0`` gives 1 (SCENE.md: a shininess of 0 gives I_s = K_s).
+    """
+    if isinstance(e, torch.Tensor):
+        return torch.pow(x, e)
+    e = float(e)
+    if e == 0:
+        return torch.ones_like(x)
+    thresh = 1e-12 ** (1.0 / e) if e > 0 else 0.0
+    y = torch.pow(x.clamp(min=thresh), e)
+    return torch.where(x < thresh, torch.zeros_like(y), y)
+
+
+def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None, model="phong"):
+    """Report equations 1-4 with the AO map on the ambient term.
+
+    Args:
+        position, normal, albedo: ``(B, H, W, 3)``; normal unit length.
+        eye: ``(B, 3)`` camera positions.
+        lights: list of ``(kind, vector (3,) or (B, 3), color (3,) or (B, 3))``; kind ``point``
+            (vector = position) or ``directional`` (vector = direction the light travels).
+        ka, kd, ks, shininess: Phong constants (floats or tensors broadcastable to ``(B, H, W, 1)``).
+        ao: ``(B, H, W, 1)`` ambient occlusion or None (1).
+        model: ``phong`` (r . v) or ``blinn`` (n . h with h = normalize(u_L + v)).
+
+    Returns:
+        ``(B, H, W, 3)`` colour clamped to [0, 1].
+    """
+    v = torch.nn.functional.normalize(eye[:, None, None, :] - position, dim=-1, eps=1e-20)
+    ia = ka if ao is None else ka * ao
+    diffuse = torch.zeros_like(albedo)
+    spec = torch.zeros_like(albedo)
+    for kind, vec, color in lights:
+        vec = torch.as_tensor(vec, dtype=position.dtype, device=position.device).reshape(-1, 3)
+        col = torch.as_tensor(color, dtype=position.dtype, device=position.device).reshape(-1, 1, 1, 3)
+        if kind == "point":
+            ul = torch.nn.functional.normalize(vec[:, None, None, :] - position, dim=-1, eps=1e-20)
+        else:
+            ul = torch.nn.functional.normalize(-vec, dim=-1)[:, None, None, :].expand_as(position)
+        ndl = (normal * ul).sum(-1, keepdim=True)
+        if model == "blinn":
+            hv = torch.nn.functional.normalize(ul + v, dim=-1, eps=1e-20)
+            base = (normal * hv).sum(-1, keepdim=True)
+        else:
+            r = 2 * ndl * normal - ul
+            base = (r * v).sum(-1, keepdim=True)
+        diffuse = diffuse + col * (kd * ndl.clamp(0, 1))
+        spec = spec + col * (ks * _power(base.clamp(0, 1), shininess))
+    return ((ia + diffuse) * albedo + spec).clamp(0, 1)
