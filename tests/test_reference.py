@@ -218,8 +218,9 @@ def test_displaced_ramp_analytic_height(camera):
 
 
 def test_vertex_normals_area_weighted():
-    # One raised vertex on grid 2: its normal is +y by symmetry... of the sums; check
-    # against the explicit sum of the up-turned cross products of its faces.
+    # One raised vertex on grid 2: every vertex normal is the normalised sum of the
+    # up-turned cross products of its faces (written out here face by face); the
+    # raised one is +y, its six faces being symmetric under a half turn.
     h = np.zeros((4, 4, 1))
     h[1:3, 1:3] = 1
     verts, _ = ref.grid_vertices(2, h, 0.5, True)

@@ -119,10 +119,17 @@ def _coords(s: int) -> torch.Tensor:
     return (torch.arange(s, dtype=torch.float64) + 0.5) / s
 
 
-def _value_noise(s: int, cells: int, gen: torch.Generator) -> torch.Tensor:
-    """Tileable value noise ``(s, s)`` in [0, 1]: a ``cells`` x ``cells`` lattice of
-    uniform values, smoothly (quintic) interpolated, wrapping at the borders."""
+def _value_noise(s: int, cells: int, gen: torch.Generator, blur: bool = False) -> torch.Tensor:
+    """Tileable value noise ``(s, s)`` in about [0, 1]: a ``cells`` x ``cells`` lattice
+    of uniform values, smoothly (quintic) interpolated, wrapping at the borders.
+    ``blur`` first smooths the lattice (binomial 1-4-6-4-1, wrapped) and rescales
+    it, which makes thresholded blobs round instead of axis-aligned."""
     lat = torch.rand(cells, cells, generator=gen, dtype=torch.float64)
+    if blur:
+        taps = torch.tensor([1.0, 4.0, 6.0, 4.0, 1.0], dtype=torch.float64) / 16
+        for dim in (0, 1):
+            lat = sum(w * torch.roll(lat, o, dims=dim) for w, o in zip(taps, range(-2, 3)))
+        lat = (lat - lat.mean()) / lat.std().clamp_min(1e-12) * 0.29 + 0.5
     t = _coords(s) * cells - 0.5
     i0 = torch.floor(t)
     f = t - i0
@@ -201,16 +208,29 @@ def _power_cells(s: int, sites: torch.Tensor, weight: torch.Tensor, soft: float)
     return cell, edge.double()
 
 
+_STONES_SEED = 1234
+_STONES_CELLS = 9
+
+
+def _stone_sites(gen: torch.Generator):
+    """The stones' sites ``(n, n, 2)`` (y, x) and weights ``(n, n)``, the first draws
+    of ``gen``: a jittered ``n`` x ``n`` grid (jitter 0.85 cell), weights up to
+    ``(0.45 / n)^2`` (see :func:`_power_cells`)."""
+    n = _STONES_CELLS
+    jitter = torch.rand(n, n, 2, generator=gen, dtype=torch.float64) - 0.5
+    sites = (torch.stack(torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij"), -1)
+             + 0.5 + 0.85 * jitter) / n
+    weight = (torch.rand(n, n, generator=gen, dtype=torch.float64) * 0.45 / n) ** 2
+    return sites, weight
+
+
 def _stones(s: int):
     """Cobblestones: each cell of a wrapped power diagram of a jittered 9 x 9 grid is
     a stone, a dome over the distance to the cell's border, with dark gaps."""
-    gen = torch.Generator().manual_seed(1234)
-    n = 9                                               # cells per side
+    gen = torch.Generator().manual_seed(_STONES_SEED)
+    sites, weight = _stone_sites(gen)
+    n = sites.shape[0]
     f64 = torch.float64
-    jitter = torch.rand(n, n, 2, generator=gen, dtype=f64) - 0.5
-    sites = (torch.stack(torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij"), -1)
-             + 0.5 + 0.85 * jitter) / n                 # (n, n, 2): (y, x)
-    weight = (torch.rand(n, n, generator=gen, dtype=f64) * 0.45 / n) ** 2
     gap = (0.35 + 0.65 * torch.rand(n * n, generator=gen, dtype=f64)) * 0.006
     top = 0.82 + 0.18 * torch.rand(n * n, generator=gen, dtype=f64)
     flat = 0.6 + 1.6 * torch.rand(n * n, generator=gen, dtype=f64)
@@ -224,7 +244,7 @@ def _stones(s: int):
     colour = ((1 - w) * pal[pick] + w * pal[mix]) * bright   # (n*n, 3)
     grain = _fbm(s, 24, 4, gen)
     blotch = _fbm(s, 6, 3, gen)
-    speck = 0.6 * _value_noise(s, 80, gen) + 0.4 * _value_noise(s, 160, gen)
+    speck = _value_noise(s, 320, gen, blur=True)
     bump = _fbm(s, 16, 3, gen)
     sand = _fbm(s, 48, 3, gen)
 
@@ -244,7 +264,8 @@ def _stones(s: int):
 
     base = colour[stone].permute(2, 0, 1)               # (3, s, s)
     shade = (0.86 + 0.3 * grain + 0.22 * blotch) * (0.72 + 0.28 * dome)
-    fleck = ((speck - 0.7) * 5).clamp(0, 1) * 0.25     # sparse darker specks
+    # dark and light grains
+    fleck = ((speck - 0.93) * 8).clamp(0, 1) * 0.3 - ((0.1 - speck) * 8).clamp(0, 1) * 0.12
     stone_rgb = base * (shade - fleck)
     gap_rgb = _rgb((0.16, 0.14, 0.12)) * (0.8 + 0.9 * sand)
     rim = _smoothstep(0.0, 0.15, t) * on
@@ -254,14 +275,18 @@ def _stones(s: int):
 
 # ----------------------------------------------------------------------------- bricks
 
+_BRICK_COLS, _BRICK_ROWS = 4, 8
+_BRICK_MORTAR = 0.0055                                 # half a mortar joint, uv units
+
+
 def _bricks(s: int):
-    """Running-bond brick wall, 4 bricks across x 8 rows, half-brick offset on odd rows."""
+    """Running-bond brick wall, 4 bricks across x 8 rows, half-brick offset on odd rows
+    (row 0 at the top starts with a joint at x = 0), recessed mortar, bevelled bricks."""
     gen = torch.Generator().manual_seed(4321)
-    cols, rows = 4, 8
-    mortar = 0.0055                                    # half mortar joint, uv units
+    cols, rows, mortar = _BRICK_COLS, _BRICK_ROWS, _BRICK_MORTAR
     bevel = 0.010                                      # rounded edge width, uv units
     nb = rows * cols
-    top = 0.86 + 0.12 * torch.rand(nb, generator=gen, dtype=torch.float64)
+    top = 0.84 + 0.1 * torch.rand(nb, generator=gen, dtype=torch.float64)
     tilt = (torch.rand(nb, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.06
     tone = 0.78 + 0.34 * torch.rand(nb, 1, generator=gen, dtype=torch.float64)
     hue = torch.rand(nb, 1, generator=gen, dtype=torch.float64)
@@ -273,7 +298,7 @@ def _bricks(s: int):
     colour = torch.lerp(colour, dark, burnt * 0.7)     # (nb, 3)
     face = _fbm(s, 32, 4, gen)
     blotch = _fbm(s, 8, 3, gen)
-    speck = 0.6 * _value_noise(s, 72, gen) + 0.4 * _value_noise(s, 144, gen)
+    speck = _value_noise(s, 256, gen, blur=True)
     chips = _fbm(s, 48, 2, gen)
     grit = _fbm(s, 96, 2, gen)
     wobble = _fbm(s, 24, 2, gen)
@@ -285,7 +310,7 @@ def _bricks(s: int):
     xs = x[None, :] * cols + 0.5 * (r % 2)              # (s, s) offset on odd rows
     c = torch.floor(xs)
     fx = xs - c
-    brick = (r.long() * cols + c.long() % cols)        # (s, s) brick id
+    b = r.long() * cols + c.long() % cols              # (s, s) brick id
     ex = torch.minimum(fx, 1 - fx) / cols               # distance to the brick's sides (uv)
     ey = torch.minimum(fy, 1 - fy) / rows
     soft = 0.0025                                      # soft minimum: rounded corners
@@ -294,14 +319,13 @@ def _bricks(s: int):
     edge = edge + 0.003 * wobble + 0.015 * (chips - 0.12).clamp_min(0)   # uneven, chipped edges
     t = ((edge - mortar) / bevel).clamp(0, 1)
     prof = torch.sqrt(1 - (1 - t) ** 2)                # quarter-round bevel
-    b = brick
     face_h = top[b] + tilt[b, 0] * (fx - 0.5) + tilt[b, 1] * (fy - 0.5) + 0.05 * face - 0.04 * blotch
     mortar_h = 0.14 + 0.04 * grit
     height = torch.lerp(mortar_h, face_h, prof).clamp(0, 1)
 
     base = colour[b].permute(2, 0, 1)                  # (3, s, s)
     shade = 0.9 + 0.35 * face + 0.3 * blotch
-    fleck = ((speck - 0.7) * 5).clamp(0, 1) * 0.3
+    fleck = ((speck - 0.93) * 8).clamp(0, 1) * 0.3 - ((0.1 - speck) * 8).clamp(0, 1) * 0.1
     brick_rgb = base * (shade - fleck) * (0.85 + 0.15 * prof)
     mortar_rgb = _rgb((0.70, 0.68, 0.64)) * (0.92 + 0.5 * grit)
     albedo = torch.lerp(mortar_rgb, brick_rgb, _smoothstep(0.0, 0.35, t))

@@ -62,10 +62,20 @@ def edge_functions(tri: torch.Tensor):
     Row k is ``v_{k+1} x v_{k+2}``; ``b_k(p) = row_k . (px, py, 1)``.
     """
     v0, v1, v2 = tri.unbind(-2)
-    e = torch.stack([torch.linalg.cross(v1, v2, dim=-1), torch.linalg.cross(v2, v0, dim=-1),
-                     torch.linalg.cross(v0, v1, dim=-1)], -2)
+    e = torch.stack([_cross(v1, v2), _cross(v2, v0), _cross(v0, v1)], -2)
     det = (v0 * e[..., 0, :]).sum(-1)
     return e, det
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a x b`` from separate multiplies and subtractions, so ``a x b == -(b x a)`` exactly.
+
+    (``torch.linalg.cross`` may fuse multiply-adds, which breaks the exact
+    antisymmetry that makes shared edges watertight.)
+    """
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
 def _screen_bbox(tri: torch.Tensor, h: int, w: int):

@@ -1,0 +1,194 @@
+"""The rasterizer against brute-force truth: coverage, watertightness, perspective, depth order."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from texrelief import Cameras, rasterize
+from texrelief.grid import Heightfield, triangle_corners
+from texrelief.render import rasterize_grid
+
+
+def _pixel_rays(cams, i=0):
+    """World-space ray directions (H, W, 3) through pixel centres, float64, from the camera basis."""
+    s, u, b = [t[i].double() for t in cams.basis()]
+    h, w = cams.height, cams.width
+    th = math.tan(math.radians(float(cams.fov_y[i])) / 2)
+    x = (2 * (torch.arange(w, dtype=torch.float64) + 0.5) / w - 1) * th * w / h
+    y = (1 - 2 * (torch.arange(h, dtype=torch.float64) + 0.5) / h) * th
+    return x[None, :, None] * s + y[:, None, None] * u - b
+
+
+def _ray_triangle(o, d, a, b, c):
+    """Moller-Trumbore, float64: (hit mask, t, barycentrics) for rays d (..., 3) from o."""
+    e1, e2 = b - a, c - a
+    p = torch.linalg.cross(d, e2.expand_as(d), dim=-1)
+    det = (p * e1).sum(-1)
+    inv = 1 / det
+    tv = o - a
+    bu = (tv * p).sum(-1) * inv
+    q = torch.linalg.cross(tv.expand_as(d), e1.expand_as(d), dim=-1)
+    bv = (d * q).sum(-1) * inv
+    t = (e2 * q).sum(-1) * inv
+    hit = (bu >= 0) & (bv >= 0) & (bu + bv <= 1) & (t > 0)
+    return hit, t, torch.stack([1 - bu - bv, bu, bv], -1)
+
+
+def test_single_triangle_covers_exactly_the_centres_inside(device):
+    cams = Cameras.look_at((0.3, 2.0, 1.7), (0, 0, 0), fov_y=50, width=61, height=47, dtype=torch.float64,
+                           device=device)
+    tri = torch.tensor([[-0.9, 0.1, -0.7], [0.8, -0.2, -0.4], [0.1, 0.3, 0.95]], dtype=torch.float64, device=device)
+    frags = rasterize(tri, torch.tensor([[0, 1, 2]], device=device), cams)
+    d = _pixel_rays(cams.to("cpu"))
+    hit, t, bary = _ray_triangle(cams.eye[0].cpu(), d, *tri.cpu())
+    assert hit.sum() > 200  # the test is not vacuous
+    assert torch.equal(frags.mask[0].cpu(), hit)
+    # barycentrics are perspective-correct: those of the 3D hit point (float64: 1e-9)
+    assert torch.allclose(frags.bary[0].cpu()[hit], bary[hit], atol=1e-9)
+    # depth is along the view axis: t * (d . forward), forward = -b
+    fwd = -cams.basis()[2][0].cpu()
+    assert torch.allclose(frags.depth[0].cpu()[hit], (t * (d * fwd).sum(-1))[hit], rtol=1e-9)
+
+
+def test_grid_is_watertight_no_pixel_twice(device):
+    """Every pixel whose ray meets the square is covered exactly once by the grid's triangles."""
+    n = 9
+    cams = Cameras.look_at((0.4, 2.2, 1.9), (0.05, 0, 0.0), fov_y=55, width=97, height=81, dtype=torch.float64,
+                           device=device)
+    hf = Heightfield(n, torch.zeros(1, n + 1, n + 1, dtype=torch.float64, device=device))
+    # count coverage by rasterizing each triangle alone: a pixel on a shared edge must go to one side only
+    tid = torch.arange(2 * n * n, device=device)
+    ci, cj = triangle_corners(n, tid)
+    verts = torch.stack([hf.xz(cj), torch.zeros_like(hf.xz(cj)), hf.xz(ci)], -1).reshape(-1, 3)
+    faces = torch.arange(verts.shape[0], device=device).view(-1, 3)
+    count = torch.zeros(cams.height, cams.width, dtype=torch.long, device=device)
+    for f in range(faces.shape[0]):
+        count += rasterize(verts, faces[f:f + 1], cams).mask[0].long()
+    # truth: pixels whose ray meets the plane y = 0 inside the square
+    d = _pixel_rays(cams.to("cpu"))
+    o = cams.eye[0].cpu()
+    t = -o[1] / d[..., 1]
+    p = o + t[..., None] * d
+    inside = (p[..., 0].abs() < 1) & (p[..., 2].abs() < 1) & (t > 0)
+    on_border = ((p[..., 0].abs() - 1).abs() < 1e-9) | ((p[..., 2].abs() - 1).abs() < 1e-9)
+    assert inside.sum() > 2000
+    assert (count.cpu()[inside] == 1).all(), "holes or double coverage inside the grid"
+    assert (count.cpu()[~inside & ~on_border] == 0).all()
+    # and the whole-grid z-buffer path draws the same pixels
+    tri_id, mask = rasterize_grid(hf, cams)
+    assert torch.equal(mask[0].cpu(), count.cpu() > 0)
+
+
+def test_edges_exactly_on_pixel_centres_drawn_once(device):
+    """Top-down view where grid lines pass exactly through pixel centres (the tie rule)."""
+    n = 4
+    # 2 atan(1/3): the square fills the image; 9 px across puts lattice lines on pixel centres
+    fov = math.degrees(2 * math.atan(1 / 3))
+    cams = Cameras.look_at((0, 3, 0), (0, 0, 0), (0, 0, -1), fov, 8 * n + 1, 8 * n + 1, dtype=torch.float64,
+                           device=device)
+    tid = torch.arange(2 * n * n, device=device)
+    hf = Heightfield(n, torch.zeros(1, n + 1, n + 1, dtype=torch.float64, device=device))
+    ci, cj = triangle_corners(n, tid)
+    verts = torch.stack([hf.xz(cj), torch.zeros_like(hf.xz(cj)), hf.xz(ci)], -1).reshape(-1, 3)
+    faces = torch.arange(verts.shape[0], device=device).view(-1, 3)
+    count = sum(rasterize(verts, faces[f:f + 1], cams).mask[0].long() for f in range(faces.shape[0]))
+    inner = count[1:-1, 1:-1]
+    assert (inner == 1).all()
+
+
+def test_perspective_correct_uv_matches_inverse_projection(device):
+    """uv of the flat grid equals the analytic ray/plane intersection mapped to uv."""
+    n = 6
+    cams = Cameras.look_at((-0.7, 0.9, 2.1), (0.1, 0, -0.2), fov_y=60, width=64, height=48, dtype=torch.float64,
+                           device=device)
+    from texrelief.gbuffer import grid_gbuffer
+    hf = Heightfield(n, torch.zeros(1, n + 1, n + 1, dtype=torch.float64, device=device))
+    tri_id, mask = rasterize_grid(hf, cams)
+    gb = grid_gbuffer(hf, None, tri_id, mask, cams.full_matrix())
+    d = _pixel_rays(cams.to("cpu"))
+    o = cams.eye[0].cpu()
+    t = -o[1] / d[..., 1]
+    p = o + t[..., None] * d
+    uv = torch.stack([(p[..., 0] + 1) / 2, (1 - p[..., 2]) / 2], -1)
+    m = mask[0].cpu()
+    assert m.sum() > 400
+    assert torch.allclose(gb.uv[0].cpu()[m], uv[m], atol=1e-9)
+    assert torch.allclose(gb.position[0].cpu()[m], p[m], atol=1e-9)
+
+
+def test_nearer_surface_wins_whatever_the_order(device):
+    cams = Cameras.look_at((0, 0, 3), (0, 0, 0), fov_y=40, width=32, height=32, dtype=torch.float64, device=device)
+    near = torch.tensor([[-1, -1, 0.5], [1, -1, 0.5], [0, 1, 0.5]], dtype=torch.float64)
+    far = torch.tensor([[-2, -2, -0.5], [2, -2, -0.5], [0, 2, -0.5]], dtype=torch.float64)
+    for order in ([near, far], [far, near]):
+        v = torch.cat(order).to(device)
+        frags = rasterize(v, torch.tensor([[0, 1, 2], [3, 4, 5]], device=device), cams)
+        near_id = 0 if order[0] is near else 1
+        d_near = 3 - 0.5
+        both = frags.mask[0]
+        centre = frags.tri_id[0, 16, 16].item()
+        assert centre == near_id
+        drawn_near = frags.tri_id[0] == near_id
+        assert torch.allclose(frags.depth[0][drawn_near], torch.full_like(frags.depth[0][drawn_near], d_near))
+        assert both.sum() > drawn_near.sum()  # the far one shows around the near one
+
+
+def test_triangle_crossing_the_near_plane(device):
+    """A camera just above a big triangle that reaches behind it: only the visible part, no garbage."""
+    cams = Cameras.look_at((0, 0.05, 0), (0, 0.0, -1), fov_y=90, width=40, height=30, dtype=torch.float64,
+                           device=device)
+    tri = torch.tensor([[-5, 0, 3], [5, 0, 3], [0, 0, -5]], dtype=torch.float64, device=device)  # under the eye
+    frags = rasterize(tri, torch.tensor([[0, 1, 2]], device=device), cams)
+    d = _pixel_rays(cams.to("cpu"))
+    hit, t, bary = _ray_triangle(cams.eye[0].cpu(), d, *tri.cpu())
+    depth = t * (d * (-cams.basis()[2][0].cpu())).sum(-1)
+    hit &= (depth >= 0.01) & (depth <= 100)
+    assert hit.sum() > 100 and (~hit).sum() > 100
+    assert torch.equal(frags.mask[0].cpu(), hit)
+    assert torch.isfinite(frags.depth).all() and torch.isfinite(frags.bary).all()
+    assert torch.allclose(frags.bary[0].cpu()[hit], bary[hit], atol=1e-8)
+
+
+def test_grazing_view_of_large_grid_bounded_memory(device):
+    """A 300x300 grid at a grazing angle: long thin triangles; rendering still agrees with coverage truth."""
+    n = 300
+    cams = Cameras.look_at((0, 0.08, 2.5), (0, 0, 0), fov_y=30, width=128, height=64, dtype=torch.float64,
+                           device=device)
+    hf = Heightfield(n, torch.zeros(1, n + 1, n + 1, dtype=torch.float64, device=device))
+    tri_id, mask = rasterize_grid(hf, cams, triangles_per_block=20000)
+    d = _pixel_rays(cams.to("cpu"))
+    o = cams.eye[0].cpu()
+    t = -o[1] / d[..., 1]
+    p = o + t[..., None] * d
+    inside = (p[..., 0].abs() < 1) & (p[..., 2].abs() < 1) & (t > 0)
+    agree = (mask[0].cpu() == inside).double().mean()
+    assert inside.sum() > 300
+    assert agree == 1.0
+
+
+def test_batch_of_views_equals_views_one_by_one(device):
+    cams = Cameras.orbit(5, elevation=35, distance=2.7, width=40, height=30, dtype=torch.float64, device=device)
+    g = torch.Generator().manual_seed(1)
+    n = 7
+    y = (torch.rand(1, n + 1, n + 1, generator=g, dtype=torch.float64) * 0.3).to(device)
+    hf = Heightfield(n, y)
+    tid, mask = rasterize_grid(hf, cams)
+    for i in range(len(cams)):
+        t1, m1 = rasterize_grid(hf, cams[i])
+        assert torch.equal(t1[0], tid[i]) and torch.equal(m1[0], mask[i])
+
+
+@pytest.mark.parametrize("chunk", [7, 1000, 1 << 20])
+def test_candidate_chunking_does_not_change_the_result(chunk, device):
+    from texrelief.raster import new_zbuffer, rasterize_clip, resolve
+    cams = Cameras.look_at((0.2, 1.0, 1.5), (0, 0, 0), fov_y=70, width=50, height=40, device=device)
+    g = torch.Generator().manual_seed(2)
+    tri = (torch.rand(1, 40, 3, 3, generator=g) * 2 - 1).to(device)
+    tri[..., 2] = tri[..., 2].abs() + 0.5  # w > 0
+    z1 = new_zbuffer(1, 40, 50, device)
+    rasterize_clip(tri, 40, 50, z1, candidate_chunk=chunk)
+    z2 = new_zbuffer(1, 40, 50, device)
+    rasterize_clip(tri, 40, 50, z2)
+    assert torch.equal(z1, z2)
+    assert (resolve(z1, 1, 40, 50)[1]).any()

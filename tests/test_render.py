@@ -1,0 +1,276 @@
+"""render(): the conventions of SCENE.md against independent, analytic truth."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from texrelief import Cameras, Light, Material, Parallax, Phong, Scene, render
+
+TOP_FOV = math.degrees(2 * math.atan(1 / 3))  # from (0, 3, 0) the square exactly fills the image
+
+
+def top_down(n, dtype=torch.float64, device="cpu"):
+    return Cameras.look_at((0, 3, 0), (0, 0, 0), (0, 0, -1), TOP_FOV, n, n, dtype=dtype, device=device)
+
+
+def rays(cams, i=0):
+    s, u, b = [t[i].double().cpu() for t in cams.basis()]
+    h, w = cams.height, cams.width
+    th = math.tan(math.radians(float(cams.fov_y[i])) / 2)
+    x = (2 * (torch.arange(w, dtype=torch.float64) + 0.5) / w - 1) * th * w / h
+    y = (1 - 2 * (torch.arange(h, dtype=torch.float64) + 0.5) / h) * th
+    return x[None, :, None] * s + y[:, None, None] * u - b
+
+
+def test_top_down_camera_reproduces_the_albedo_image(device):
+    g = torch.Generator().manual_seed(0)
+    alb = torch.rand(3, 24, 24, generator=g, dtype=torch.float64)
+    scene = Scene(material=Material.from_tensors(albedo=alb, dtype=torch.float64, device=device), grid=5,
+                  phong=Phong(ka=1, kd=0, ks=0))
+    res = render(scene, top_down(24, device=device))
+    assert res.mask.all()
+    # pixel centres land on texel centres: the bilinear fetch is exact up to float64 rounding
+    assert torch.allclose(res.rgb[0].cpu(), alb, atol=1e-12)
+    assert torch.allclose(res.albedo[0].cpu(), alb, atol=1e-12)
+
+
+def test_gray_albedo_broadcasts_and_alpha_is_ignored(device):
+    g = torch.Generator().manual_seed(0)
+    gray = torch.rand(1, 8, 8, generator=g, dtype=torch.float64)
+    rgba = torch.cat([gray.expand(3, -1, -1), torch.zeros(1, 8, 8, dtype=torch.float64)])
+    sc = Phong(ka=1, kd=0, ks=0)
+    a = render(Scene(material=Material.from_tensors(albedo=gray, dtype=torch.float64), grid=2, phong=sc),
+               top_down(8))
+    b = render(Scene(material=Material.from_tensors(albedo=rgba, dtype=torch.float64), grid=2, phong=sc),
+               top_down(8))
+    assert torch.allclose(a.rgb, gray.expand(3, -1, -1)[None], atol=1e-12)
+    assert torch.equal(a.rgb, b.rgb)
+
+
+def test_height_ramp_seen_from_the_side_has_analytic_depth_and_position(device):
+    """h(u) = u (texel centres) displaces the grid into the plane y = s (x + 1) / 2."""
+    w_tex, n, s = 16, 8, 0.3
+    ramp = ((torch.arange(w_tex, dtype=torch.float64) + 0.5) / w_tex).expand(1, 4, -1)
+    scene = Scene(material=Material.from_tensors(height=ramp, dtype=torch.float64, device=device), grid=n,
+                  height_scale=s, normal="geometry")
+    cams = Cameras.look_at((0.4, 0.5, 2.6), (0.0, 0.15, 0.0), fov_y=40, width=64, height=48, dtype=torch.float64,
+                           device=device)
+    res = render(scene, cams)
+    d = rays(cams)
+    o = cams.eye[0].cpu()
+    t = (s / 2 * (o[0] + 1) - o[1]) / (d[..., 1] - s / 2 * d[..., 0])
+    p = o + t[..., None] * d
+    # inside the first and last column of quads the repeat wrap bends the ramp: compare the interior
+    interior = (p[..., 0].abs() < 1 - 2 / n) & (p[..., 2].abs() < 0.98)
+    assert interior.sum() > 200
+    m = res.mask[0].cpu() & interior
+    assert m.sum() == interior.sum()
+    fwd = -cams.basis()[2][0].cpu()
+    depth = t * (d * fwd).sum(-1)
+    assert torch.allclose(res.depth[0].cpu()[m], depth[m], atol=1e-9)
+    assert torch.allclose(res.position[0].permute(1, 2, 0).cpu()[m], p[m], atol=1e-9)
+    # the geometry normal of a plane is its normal (-s/2, 1, 0) normalised, away from the wrapped border
+    nrm = torch.nn.functional.normalize(torch.tensor([-s / 2, 1.0, 0.0], dtype=torch.float64), dim=0)
+    inner = m & (p[..., 0].abs() < 1 - 4 / n)
+    got = res.normal[0].permute(1, 2, 0).cpu()[inner]
+    assert inner.sum() > 100 and torch.allclose(got, nrm.expand_as(got), atol=1e-9)
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_constant_tangent_normal_gives_the_tbn_world_normal(flip, device):
+    n_t = torch.nn.functional.normalize(torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64), dim=0)
+    stored = n_t.clone()
+    if flip:  # a DirectX map stores green negated
+        stored[1] = -stored[1]
+    enc = ((stored + 1) / 2).view(3, 1, 1).expand(3, 5, 7)
+    scene = Scene(material=Material.from_tensors(normal=enc, flip_green=flip, dtype=torch.float64, device=device),
+                  grid=3, normal="map")
+    cams = Cameras.orbit(3, elevation=50, distance=3, width=20, height=20, dtype=torch.float64, device=device)
+    res = render(scene, cams)
+    # T = +x, B = -z, N = +y: world = (n_t.x, n_t.z, -n_t.y)
+    expect = torch.tensor([n_t[0], n_t[2], -n_t[1]], dtype=torch.float64)
+    got = res.normal.permute(0, 2, 3, 1)[res.mask].cpu()
+    assert res.mask.sum() > 200
+    assert torch.allclose(got, expect.expand_as(got), atol=1e-12)
+
+
+def _phong_by_hand(p, n, c, eye, light, lc, ka, kd, ks, es, ao=1.0):
+    ul = (light - p) / np.linalg.norm(light - p)
+    v = (eye - p) / np.linalg.norm(eye - p)
+    r = 2 * np.dot(n, ul) * n - ul
+    ia = ka * ao
+    idf = kd * min(max(np.dot(n, ul), 0), 1)
+    isp = ks * min(max(np.dot(r, v), 0), 1) ** es
+    return np.clip((ia + idf * lc) * c + isp * lc, 0, 1)
+
+
+def test_phong_matches_the_equations_at_every_pixel(device):
+    g = torch.Generator().manual_seed(3)
+    alb = torch.rand(3, 6, 6, generator=g, dtype=torch.float64)
+    lc = np.array([1.0, 0.7, 0.4])
+    scene = Scene(material=Material.from_tensors(albedo=alb, dtype=torch.float64, device=device), grid=2,
+                  lights=(Light(position=(0.3, 1.2, -0.2), color=tuple(lc)),),
+                  phong=Phong(ka=0.15, kd=0.7, ks=0.5, shininess=8))
+    cams = Cameras.look_at((0.2, 1.5, 1.8), (0, 0, 0), fov_y=50, width=24, height=20, dtype=torch.float64,
+                           device=device)
+    res = render(scene, cams)
+    pos = res.position[0].permute(1, 2, 0).cpu().numpy()
+    col = res.albedo[0].permute(1, 2, 0).cpu().numpy()
+    rgb = res.rgb[0].permute(1, 2, 0).cpu().numpy()
+    m = res.mask[0].cpu().numpy()
+    assert m.sum() > 100
+    for r_, c_ in zip(*np.nonzero(m)):
+        want = _phong_by_hand(pos[r_, c_], np.array([0, 1.0, 0]), col[r_, c_], cams.eye[0].cpu().numpy(),
+                              np.array([0.3, 1.2, -0.2]), lc, 0.15, 0.7, 0.5, 8)
+        np.testing.assert_allclose(rgb[r_, c_], want, atol=1e-12)
+
+
+def test_shininess_zero_gives_full_specular(device):
+    scene = Scene(grid=1, phong=Phong(ka=0, kd=0, ks=0.37, shininess=0), material=Material.neutral(dtype=torch.float64))
+    res = render(scene, top_down(8))
+    assert torch.allclose(res.rgb[res.mask.expand(1, 8, 8)[:, None].expand(-1, 3, -1, -1)],
+                          torch.tensor(0.37, dtype=torch.float64))
+
+
+def test_specular_is_not_masked_by_n_dot_l(device):
+    """Light below the surface: I_d = 0, but r . v can still be positive (SCENE.md)."""
+    scene = Scene(grid=1, material=Material.neutral(dtype=torch.float64),
+                  lights=(Light(position=(0.0, -1.0, 0.0)),), phong=Phong(ka=0, kd=1, ks=1, shininess=1))
+    cams = Cameras.look_at((0, -2, 0.001), (0, 0, 0), (0, 0, -1), 30, 9, 9, dtype=torch.float64)
+    res = render(scene, cams)  # seen from below: the back of the surface is drawn (no culling)
+    assert res.mask.all()
+    # n = +y, u_L = -y, r = 2 (n.u_L) n - u_L = -y; v = -y: r . v = 1 at the centre
+    assert res.rgb[0, :, 4, 4].min() > 0.99
+
+
+def test_background_and_empty_buffers(device):
+    scene = Scene(grid=2, material=Material.neutral(dtype=torch.float64), background=(0.1, 0.2, 0.3))
+    cams = Cameras.look_at((0, 3, 0), (0, 0, 0), (0, 0, -1), 60, 16, 16, dtype=torch.float64)
+    res = render(scene, cams)
+    empty = ~res.mask[0]
+    assert empty.sum() > 20
+    assert torch.allclose(res.rgb[0][:, empty], torch.tensor([[0.1], [0.2], [0.3]], dtype=torch.float64))
+    for f in ("position", "normal", "uv", "albedo"):
+        assert (getattr(res, f)[0][:, empty] == 0).all(), f
+    assert (res.depth[0][empty] == 0).all() and (res.ao[0][empty] == 0).all()
+
+
+def _rand_material(seed, dtype=torch.float64, sizes=((5, 7), (6, 4), (9, 3), (4, 11)), m=1):
+    g = torch.Generator().manual_seed(seed)
+    (ha, wa), (hh, wh), (hn, wn), (ho, wo) = sizes
+    nt = torch.rand(m, 3, hn, wn, generator=g, dtype=dtype)
+    nt[:, 2] = 0.75 + 0.25 * nt[:, 2]
+    return Material.from_tensors(albedo=torch.rand(m, 3, ha, wa, generator=g, dtype=dtype),
+                                 height=torch.rand(m, 1, hh, wh, generator=g, dtype=dtype), normal=nt,
+                                 ao=torch.rand(m, 1, ho, wo, generator=g, dtype=dtype), dtype=dtype)
+
+
+@pytest.mark.parametrize("mode", ["none", "offset", "relief"])
+def test_batch_equals_views_one_by_one(mode, device):
+    mat = _rand_material(4, m=3)
+    scene = Scene(material=mat.to(device=device), grid=6, normal="geometry" if mode == "none" else "map",
+                  parallax=Parallax(mode=mode, layers=8))
+    cams = Cameras.orbit(3, elevation=40, distance=2.8, width=24, height=18, dtype=torch.float64, device=device)
+    full = render(scene, cams)
+    chunked = render(scene, cams, batch_size=2)
+    for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
+        assert torch.equal(getattr(full, f), getattr(chunked, f)), f
+    for i in range(3):
+        one_mat = Material(**{k: getattr(mat, k)[i:i + 1] for k in ("albedo", "height", "normal", "ao")},
+                           given=mat.given)
+        one = render(Scene(material=one_mat.to(device=device), grid=6, normal=scene.normal,
+                           parallax=scene.parallax), cams[i])
+        for f in ("rgb", "mask", "depth", "uv"):
+            assert torch.allclose(getattr(one, f)[0].double(), getattr(full, f)[i].double(), atol=1e-12), (f, i)
+
+
+def test_neutral_maps_equal_missing_maps(device):
+    """Identity tests: a neutral normal map = no map, AO = 1 = AO off, albedo 1 = no albedo."""
+    cams = Cameras.orbit(2, elevation=35, distance=2.6, width=20, height=16, dtype=torch.float64)
+    g = torch.Generator().manual_seed(5)
+    h = torch.rand(1, 6, 6, generator=g, dtype=torch.float64)
+    base = render(Scene(material=Material.from_tensors(height=h, dtype=torch.float64), grid=5), cams)
+    neutral = Material.from_tensors(height=h, albedo=torch.ones(3, 3, 3, dtype=torch.float64),
+                                    normal=torch.tensor([0.5, 0.5, 1.0], dtype=torch.float64).view(3, 1, 1).expand(3, 4, 5),
+                                    ao=torch.ones(1, 2, 2, dtype=torch.float64), dtype=torch.float64)
+    same = render(Scene(material=neutral, grid=5), cams)
+    no_ao = render(Scene(material=neutral, grid=5, ao=False), cams)
+    for r in (same, no_ao):
+        assert torch.equal(r.mask, base.mask)
+        assert torch.allclose(r.rgb, base.rgb, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["offset", "offset_limited", "steep", "occlusion", "relief"])
+def test_flat_height_gives_no_parallax_shift(mode, device):
+    mat = Material.from_tensors(albedo=torch.rand(3, 8, 8, dtype=torch.float64),
+                                height=torch.zeros(1, 8, 8, dtype=torch.float64), dtype=torch.float64)
+    cams = Cameras.orbit(2, elevation=20, distance=2.5, width=24, height=16, dtype=torch.float64)
+    a = render(Scene(material=mat, grid=4), cams)
+    b = render(Scene(material=mat, grid=4, parallax=Parallax(mode=mode, layers=6)), cams)
+    assert torch.equal(a.mask, b.mask)
+    # relief returns the midpoint of its last bisection interval [0, s / layers / 2^8], so on a flat
+    # map it stays s / layers / 2^9 above the base: a shift of at most that times |v_t.xy| / (2 v_t.z)
+    # (about 2 at elevation 20 degrees); every other mode lands exactly on the base.
+    tol = 0.2 / 6 / 2 ** 9 * 2 if mode == "relief" else 1e-12
+    assert (a.uv - b.uv).abs().max() <= tol
+
+
+@pytest.mark.parametrize("mode", ["offset", "offset_limited", "steep", "occlusion", "relief"])
+def test_parallax_vanishes_looking_straight_down(mode, device):
+    g = torch.Generator().manual_seed(6)
+    mat = Material.from_tensors(height=torch.rand(1, 9, 9, generator=g, dtype=torch.float64), dtype=torch.float64)
+    cams = Cameras.look_at((0, 3, 0), (0, 0, 0), (0, 0, -1), TOP_FOV, 15, 15, dtype=torch.float64)
+    res = render(Scene(material=mat, grid=4, parallax=Parallax(mode=mode, discard=False)), cams)
+    flat = render(Scene(material=mat, grid=4, displace=False), cams)
+    # the centre ray is vertical: v_t.xy = 0, no shift at all
+    assert torch.allclose(res.uv[0, :, 7, 7], flat.uv[0, :, 7, 7], atol=1e-15)
+    # elsewhere the shift is bounded by s * max(h) * |v_t.xy| / (2 v_t.z) (<= 0.2 / 2 * (1 / 3))
+    shift = (res.uv - flat.uv).norm(dim=1)
+    v = torch.nn.functional.normalize(cams.eye[0].view(1, 3, 1, 1) - flat.position, dim=1)
+    bound = 0.2 * v[:, [0, 2]].norm(dim=1) / (2 * v[:, 1]) + 1e-12
+    assert (shift <= bound).all()
+
+
+@pytest.mark.parametrize("mode", ["offset", "offset_limited", "steep", "occlusion", "relief"])
+def test_discard_removes_exactly_the_pixels_leaving_the_texture(mode, device):
+    g = torch.Generator().manual_seed(7)
+    mat = Material.from_tensors(height=torch.rand(1, 12, 12, generator=g, dtype=torch.float64), dtype=torch.float64)
+    cams = Cameras.look_at((0.3, 0.6, 2.4), (0, 0, 0), fov_y=55, width=48, height=36, dtype=torch.float64)
+    keep = render(Scene(material=mat, grid=4, parallax=Parallax(mode=mode, discard=False)), cams)
+    disc = render(Scene(material=mat, grid=4, parallax=Parallax(mode=mode, discard=True)), cams)
+    inside = ((keep.uv >= 0) & (keep.uv <= 1)).all(1)
+    assert (keep.mask & ~inside).sum() > 5  # some pixels do leave
+    assert torch.equal(disc.mask, keep.mask & inside)
+    assert torch.equal(disc.rgb[disc.mask[:, None].expand(-1, 3, -1, -1)],
+                       keep.rgb[disc.mask[:, None].expand(-1, 3, -1, -1)])
+
+
+def test_ao_darkens_only_the_ambient_term(device):
+    ao = torch.full((1, 4, 4), 0.25, dtype=torch.float64)
+    cams = Cameras.orbit(1, elevation=45, distance=2.5, width=16, height=16, dtype=torch.float64)
+    with_ao = render(Scene(material=Material.from_tensors(ao=ao, dtype=torch.float64), grid=2), cams)
+    no_ao = render(Scene(material=Material.from_tensors(ao=ao, dtype=torch.float64), grid=2, ao=False), cams)
+    diff = (no_ao.rgb - with_ao.rgb)[no_ao.mask[:, None].expand(-1, 3, -1, -1)]
+    # albedo 1: the difference is K_a (1 - ao) = 0.15 unless the sum saturates at 1
+    sat = (no_ao.rgb >= 1)[no_ao.mask[:, None].expand(-1, 3, -1, -1)]
+    assert torch.allclose(diff[~sat], torch.tensor(0.2 * 0.75, dtype=torch.float64), atol=1e-12)
+
+
+def test_displace_and_parallax_together_is_an_error():
+    from texrelief import SceneError
+    with pytest.raises(SceneError, match="displace"):
+        Scene(displace=True, parallax=Parallax(mode="offset"))
+    assert Scene(parallax=Parallax(mode="offset")).displaced is False
+    assert Scene().displaced is True
+
+
+def test_dtype_and_device_follow_the_scene(device):
+    mat = _rand_material(8, dtype=torch.float32).to(device=device)
+    cams = Cameras.orbit(2, width=12, height=10, device=device)
+    res = render(Scene(material=mat, grid=3), cams)
+    for f in ("rgb", "depth", "position", "normal", "uv", "albedo", "ao"):
+        t = getattr(res, f)
+        assert t.dtype == torch.float32 and t.device.type == device.type, f
+    assert res.mask.dtype == torch.bool
+    assert res.rgb.shape == (2, 3, 10, 12) and res.uv.shape == (2, 2, 10, 12) and res.depth.shape == (2, 10, 12)
