@@ -66,8 +66,12 @@ SCENES = {
         {"grid": 9, "normal": "map", "parallax": {"mode": "offset_limited", "discard": False},
          "phong": {"ks": 0.2, "shininess": 0}},
         _maps(5, {"albedo": (12, 7), "height": (10, 14), "normal": (6, 6), "ao": (9, 5)})),
-    "steep": (
-        {"grid": 8, "normal": "geometry", "parallax": {"mode": "steep", "layers": 16}},
+    "steep_light_below": (
+        # The light is below the surface: n . u_L < 0 everywhere, so only the
+        # (unmasked) specular term lights the view from the -x side.
+        {"grid": 8, "normal": "geometry", "parallax": {"mode": "steep", "layers": 16},
+         "light": {"position": [2.5, -0.1, 0.3], "color": [1.0, 0.9, 0.8]},
+         "phong": {"ks": 0.8, "shininess": 2}},
         _maps(6, {"albedo": (11, 11), "height": (6, 10)})),
     "occlusion": (
         {"grid": 10, "normal": "map", "height_scale": 0.15, "parallax": {"mode": "occlusion", "layers": 24},
@@ -79,8 +83,9 @@ SCENES = {
 }
 
 # Per-buffer tolerances over the pixels both renderers draw, for the float32
-# renderer (the reference is float64): (absolute tolerance, fraction of pixels
-# that must be within it). Measured errors are about 10x below each bound.
+# renderer (the reference is float64): absolute tolerances, met by 99.5% of
+# the pixels, the mean error below a quarter of it. Measured (CPU): the 99.5th
+# percentiles are at least 6x below each bound, the means 100x.
 #  - depth: float32 eps (6e-8) times depths of ~3 times the conditioning of the
 #    perspective division gives ~1e-5.
 #  - position, uv: ~1e-6 from the rasterizer; relief's bisection in float32
@@ -92,9 +97,10 @@ SCENES = {
 # such a boundary may rightly pick the other side (a different value, not a
 # small error); 0.5% of the pixels may do so.
 TOLERANCES_F32 = {"depth": 1e-4, "position": 1e-4, "uv": 1e-4, "normal": 1e-3}
-# In float64 the two renderers evaluate the same equations to ~1e-12; the
-# bounds leave room for the conditioning of the search and of the division by v_t.z.
-TOLERANCES_F64 = {"depth": 1e-8, "position": 1e-8, "uv": 1e-8, "normal": 1e-7}
+# In float64 the two renderers evaluate the same equations: measured max errors
+# are ~1e-13 (normals 1e-12); 1e-9 leaves room for the conditioning of the
+# parallax search and of the division by v_t.z at grazing angles.
+TOLERANCES_F64 = {"depth": 1e-9, "position": 1e-9, "uv": 1e-9, "normal": 1e-9}
 FRACTION = 0.995
 MIN_PSNR = 40.0  # dB over the pixels both draw (SCENE.md colours are in [0, 1])
 

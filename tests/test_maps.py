@@ -244,3 +244,10 @@ def test_ao_batch_dtype_and_resolution():
 def test_ao_bad_arguments(kw, match):
     with pytest.raises(TexreliefError, match=match):
         ao_from_height(torch.rand(1, 1, 8, 8), **kw)
+
+
+def test_ao_gradcheck():
+    # Differentiable almost everywhere (max of horizon slopes); a random map is generic.
+    height = torch.rand(1, 1, 5, 6, dtype=torch.float64, requires_grad=True,
+                        generator=torch.Generator().manual_seed(4))
+    assert torch.autograd.gradcheck(lambda h: ao_from_height(h, 0.5, directions=3, radius=0.7, steps=2), (height,))

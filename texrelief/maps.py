@@ -131,28 +131,26 @@ def ao_from_height(height: torch.Tensor, height_scale: float = 0.2, directions: 
     world = height * s
     padded = _wrap_pad(world, pad_y, pad_x)
     occlusion = torch.zeros_like(height)
-    best = torch.empty_like(height)
-    tmp = torch.empty_like(height)
+    zero = torch.zeros_like(height)
     for d in range(nd):
         a = 2 * math.pi * d / nd
         ct, st = math.cos(a), math.sin(a)
-        best.zero_()                                   # horizon slopes clamped at 0
+        best = zero                                    # horizon slopes clamped at 0
         for k in range(1, ns + 1):
             r = r_max * k / ns
             ox = ct * r * px_per_world_x               # columns to the right (+u)
             oy = -st * r * px_per_world_y              # rows down (B = image up)
-            _bilinear_shift(padded, pad_y, pad_x, hh, ww, oy, ox, tmp)
-            tmp.sub_(world).mul_(1.0 / r)              # tan of the elevation angle
-            torch.maximum(best, tmp, out=best)
+            sample = _bilinear_shift(padded, pad_y, pad_x, hh, ww, oy, ox)
+            best = torch.maximum(best, (sample - world) * (1.0 / r))   # tan of the elevation
         # sin(atan(t)) = t / sqrt(1 + t^2)
-        occlusion.add_(best * torch.rsqrt(best * best + 1))
-    return (1 - occlusion / nd).clamp_(0, 1)
+        occlusion = occlusion + best * torch.rsqrt(best * best + 1)
+    return (1 - occlusion / nd).clamp(0, 1)
 
 
 def _bilinear_shift(padded: torch.Tensor, py: int, px: int, h: int, w: int,
-                    oy: float, ox: float, out: torch.Tensor) -> torch.Tensor:
-    """``out[i, j] = f(i + oy, j + ox)``, f the bilinear interpolant of the wrapped
-    map whose padded copy (``py`` rows, ``px`` columns each side) is ``padded``."""
+                    oy: float, ox: float) -> torch.Tensor:
+    """``f(i + oy, j + ox)`` for every texel ``(i, j)``, f the bilinear interpolant of the
+    wrapped map whose padded copy (``py`` rows, ``px`` columns each side) is ``padded``."""
     iy, ix = math.floor(oy), math.floor(ox)
     fy, fx = oy - iy, ox - ix
     y0, x0 = py + iy, px + ix
@@ -162,11 +160,8 @@ def _bilinear_shift(padded: torch.Tensor, py: int, px: int, h: int, w: int,
 
     # lerp (a + f (b - a)) keeps a constant map exactly constant.
     eps = 1e-9
-    if fx > eps:
-        torch.lerp(tap(0, 0), tap(0, 1), fx, out=out)
-    else:
-        out.copy_(tap(0, 0))
-    if fy > eps:
-        row = torch.lerp(tap(1, 0), tap(1, 1), fx) if fx > eps else tap(1, 0)
-        out.lerp_(row, fy)
-    return out
+
+    def row(dy):
+        return torch.lerp(tap(dy, 0), tap(dy, 1), fx) if fx > eps else tap(dy, 0)
+
+    return torch.lerp(row(0), row(1), fy) if fy > eps else row(0)

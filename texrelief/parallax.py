@@ -15,6 +15,10 @@ from .sampling import PaddedMap, sample
 MODES = ("none", "offset", "offset_limited", "steep", "occlusion", "relief")
 RELIEF_BISECTIONS = 8
 _MIN_VZ = 1e-6
+#: a ray sample counts as a hit up to this many ulps (of the dtype) of the height scale above the
+#: surface: bilinear weights that sum to 1 - 1 ulp must not turn a plateau at h = 1 (exact in a
+#: texture unit's lerps) into a miss at k = 0
+_HIT_ULPS = 4
 
 
 def tangent_view(eye: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
@@ -51,6 +55,7 @@ def march(uv, v_t, height: PaddedMap, scale: float, layers: int, refine: str = "
     """
     d = _per_height(v_t)
     n = int(layers)
+    tol = _HIT_ULPS * torch.finfo(uv.dtype).eps * scale
     found = torch.zeros(uv.shape[:-1] + (1,), dtype=torch.bool, device=uv.device)
     h_hit = torch.zeros(uv.shape[:-1] + (1,), dtype=uv.dtype, device=uv.device)  # ray height H_k at the hit
     gap_prev = torch.zeros_like(h_hit)          # H_{k-1} - s h(uv_{k-1})
@@ -61,7 +66,7 @@ def march(uv, v_t, height: PaddedMap, scale: float, layers: int, refine: str = "
         hk = scale * (1.0 - k / n)
         surf = scale * sample(height, uv + hk * d)
         gap = hk - surf
-        hit = (gap <= 0) if k < n else torch.ones_like(found)
+        hit = (gap <= tol) if k < n else torch.ones_like(found)
         new = hit & ~found
         h_hit = torch.where(new, torch.full_like(h_hit, hk), h_hit)
         gap_at_prev = torch.where(new, gap_prev, gap_at_prev)
@@ -85,7 +90,7 @@ def march(uv, v_t, height: PaddedMap, scale: float, layers: int, refine: str = "
         lo, hi = h_above, h_hit  # lo above the surface, hi on or below it
         for _ in range(RELIEF_BISECTIONS):
             mid = 0.5 * (lo + hi)
-            below = mid <= scale * sample(height, uv + mid * d)
+            below = mid <= scale * sample(height, uv + mid * d) + tol
             hi = torch.where(below, mid, hi)
             lo = torch.where(below, lo, mid)
         hstar = 0.5 * (lo + hi)

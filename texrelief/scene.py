@@ -91,7 +91,7 @@ class Scene:
 
     def __post_init__(self):
         check_int(self.grid, "grid", lo=1, hi=1 << 15)
-        check_range(self.height_scale, "height_scale")
+        check_range(self.height_scale, "height_scale", 0)
         check_choice(self.normal, "normal", NORMAL_MODES)
         check_choice(self.parallax.mode, "parallax.mode", PARALLAX_MODES)
         check_int(self.parallax.layers, "parallax.layers", lo=1, hi=4096)
@@ -176,7 +176,7 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
     if material is None:
         material = material_from_dict(d.get("material", {}), base_dir, device, dtype)
     grid = check_int(d.get("grid", 100), "grid", lo=1, hi=1 << 15)
-    height_scale = check_range(d.get("height_scale", 0.2), "height_scale")
+    height_scale = check_range(d.get("height_scale", 0.2), "height_scale", 0)
     displace = d.get("displace", None)
     if displace is not None:
         displace = check_bool(displace, "displace")

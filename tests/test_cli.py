@@ -1,0 +1,112 @@
+"""The texrelief command: outputs as SCENE.md says, exit status 2 and no partial output on bad input."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import imageio.v3 as iio
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "texrelief", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=600)
+
+
+def small_scene(tmp_path, **over):
+    d = {"material": {"preset": "bricks", "size": 64}, "grid": 10, "normal": "map",
+         "parallax": {"mode": "occlusion", "layers": 8},
+         "cameras": [{"eye": [0, 1.5, 2.0]}, {"eye": [1.5, 1.0, 1.0], "fov_y": 50}, {"eye": [0, 3, 0.01]}],
+         "image": {"width": 40, "height": 30}}
+    d.update(over)
+    p = tmp_path / "scene.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+def test_help_explains_the_commands():
+    r = run("--help")
+    assert r.returncode == 0 and "render" in r.stdout
+    r = run("render", "--help")
+    assert r.returncode == 0 and "buffers.npz" in r.stdout and "--batch" in r.stdout and "--device" in r.stdout
+
+
+def test_render_scene_file_writes_what_the_page_says(tmp_path):
+    p = small_scene(tmp_path)
+    out = tmp_path / "out"
+    r = run("render", str(p), "--out", str(out), "--batch", "2")
+    assert r.returncode == 0, r.stderr
+    assert "rendered 3 views in" in r.stdout and "ms/view" in r.stdout
+    assert sorted(os.listdir(out)) == ["buffers.npz", "rgb_0000.png", "rgb_0001.png", "rgb_0002.png"]
+    z = np.load(out / "buffers.npz")
+    shapes = {"rgb": (3, 30, 40, 3), "mask": (3, 30, 40), "depth": (3, 30, 40), "normal": (3, 30, 40, 3),
+              "uv": (3, 30, 40, 2), "position": (3, 30, 40, 3)}
+    assert set(z.files) == set(shapes)
+    for k, s in shapes.items():
+        assert z[k].shape == s and z[k].dtype == np.float32, k
+    for i in range(3):
+        png = iio.imread(out / f"rgb_{i:04d}.png")
+        assert png.shape == (30, 40, 3) and png.dtype == np.uint8
+        assert np.array_equal(png, np.floor(255 * np.clip(z["rgb"][i].astype(np.float64), 0, 1) + 0.5).astype(np.uint8))
+    m = z["mask"].astype(bool)
+    assert m.any() and (~m).any()
+    assert (z["depth"][~m] == 0).all() and (z["depth"][m] > 0).all()
+
+
+def test_default_render_needs_no_files(tmp_path):
+    out = tmp_path / "out"
+    r = run("render", "--out", str(out), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    files = sorted(os.listdir(out))
+    assert files == ["buffers.npz", "contact_sheet.png"] + [f"rgb_{i:04d}.png" for i in range(8)] + ["scene.json"]
+    sheet = iio.imread(out / "contact_sheet.png")
+    assert sheet.shape[0] > 2 * 256 and sheet.shape[1] > 2 * 256
+    z = np.load(out / "buffers.npz")
+    assert z["rgb"].shape == (8, 256, 256, 3)
+    # the written scene re-renders the same images
+    out2 = tmp_path / "again"
+    r = run("render", str(out / "scene.json"), "--out", str(out2))
+    assert r.returncode == 0, r.stderr
+    assert np.array_equal(np.load(out2 / "buffers.npz")["rgb"], z["rgb"])
+
+
+@pytest.mark.parametrize("content,msg", [
+    ("{not json", "not valid JSON"),
+    (json.dumps({"grid": 0}), "grid: expected an integer"),
+    (json.dumps({"parallax": {"mode": "warp"}}), "parallax.mode"),
+    (json.dumps({"material": {"albedo": "missing.png"}}), "missing.png: no such file"),
+    (json.dumps({"cameras": [{"eye": [0, 0, 0]}]}), "equals target"),
+    (json.dumps({"image": {"width": 0}}), "image.width"),
+    (json.dumps({"unknown": 1}), "unknown key 'unknown'"),
+])
+def test_bad_input_exit_2_and_nothing_written(tmp_path, content, msg):
+    p = tmp_path / "bad.json"
+    p.write_text(content)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("earlier work")
+    r = run("render", str(p), "--out", str(out))
+    assert r.returncode == 2
+    assert msg in r.stderr and "Traceback" not in r.stderr
+    assert os.listdir(out) == ["keep.txt"] and (out / "keep.txt").read_text() == "earlier work"
+    assert sorted(os.listdir(tmp_path)) == ["bad.json", "out"]  # no temporary folder left behind
+
+
+def test_empty_and_corrupt_images_exit_2(tmp_path):
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)
+    for name, msg in (("empty.png", "empty file"), ("bad.png", "bad.png")):
+        p = small_scene(tmp_path, material={"height": name})
+        r = run("render", str(p), "--out", str(tmp_path / "o"))
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
+        assert not (tmp_path / "o").exists()
+
+
+def test_bad_options_exit_2(tmp_path):
+    p = small_scene(tmp_path)
+    assert run("render", str(p), "--out", str(tmp_path / "o"), "--batch", "0").returncode == 2
+    r = run("render", str(p), "--out", str(tmp_path / "o"), "--device", "nonsense")
+    assert r.returncode == 2 and "--device" in r.stderr
+    assert not (tmp_path / "o").exists()
