@@ -16,6 +16,9 @@ import sys
 import time
 
 EXIT_BAD_INPUT = 2
+#: modules that add a sub-command through ``add_cli(subparsers)``; the handler is set with
+#: ``parser.set_defaults(func=handler)`` and returns the exit status
+SUBCOMMAND_MODULES = ("texrelief.figures", "texrelief.generate", "texrelief.bench")
 
 DEFAULT_SCENE = {
     "material": {"preset": "stones"},
@@ -62,6 +65,16 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="compute precision")
     r.add_argument("--contact-sheet", action="store_true", help="also write contact_sheet.png for a scene file")
     r.add_argument("--threads", type=int, default=None, metavar="N", help="CPU threads for torch")
+    r.set_defaults(func=_render)
+    import importlib
+    for mod in SUBCOMMAND_MODULES:  # each adds its own sub-command: add_cli(subparsers)
+        try:
+            m = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name == mod:
+                continue
+            raise
+        m.add_cli(sub)
     return p
 
 
@@ -73,15 +86,13 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     from ._checks import TexreliefError
     try:
-        if args.command == "render":
-            return _render(args)
+        return int(args.func(args) or 0)
     except TexreliefError as e:
         print(f"texrelief {args.command}: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"texrelief {args.command}: interrupted", file=sys.stderr)
         return 130
-    return 0
 
 
 def _device(name: str):
