@@ -7,7 +7,12 @@ import torch
 
 from texrelief import Cameras, rasterize
 from texrelief.grid import Heightfield, triangle_corners
-from texrelief.render import rasterize_grid
+from texrelief.raster import resolve
+from texrelief.render import rasterize_grid as _zbuffer_grid
+
+
+def rasterize_grid(hf, cams, **kw):
+    return resolve(_zbuffer_grid(hf, cams, **kw), len(cams), cams.height, cams.width)
 
 
 def _pixel_rays(cams, i=0):
@@ -102,10 +107,10 @@ def test_perspective_correct_uv_matches_inverse_projection(device):
     n = 6
     cams = Cameras.look_at((-0.7, 0.9, 2.1), (0.1, 0, -0.2), fov_y=60, width=64, height=48, dtype=torch.float64,
                            device=device)
-    from texrelief.gbuffer import grid_gbuffer
+    from texrelief.gbuffer import GBuffer, grid_surface
     hf = Heightfield(n, torch.zeros(1, n + 1, n + 1, dtype=torch.float64, device=device))
-    tri_id, mask = rasterize_grid(hf, cams)
-    gb = grid_gbuffer(hf, None, tri_id, mask, cams.full_matrix())
+    gb = GBuffer.from_surface(grid_surface(hf, None, cams, _zbuffer_grid(hf, cams)))
+    mask = gb.mask
     d = _pixel_rays(cams.to("cpu"))
     o = cams.eye[0].cpu()
     t = -o[1] / d[..., 1]

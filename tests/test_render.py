@@ -174,8 +174,11 @@ def test_batch_equals_views_one_by_one(mode, device):
     cams = Cameras.orbit(3, elevation=40, distance=2.8, width=24, height=18, dtype=torch.float64, device=device)
     full = render(scene, cams)
     chunked = render(scene, cams, batch_size=2)
-    for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
-        assert torch.equal(getattr(full, f), getattr(chunked, f)), f
+    assert torch.equal(full.mask, chunked.mask)
+    # not bitwise: torch's vectorised pow/sqrt (Sleef) and its scalar tail loop can differ by an ulp,
+    # and a pixel's place in the flat array depends on the chunking
+    for f in ("rgb", "depth", "position", "normal", "uv", "albedo", "ao"):
+        assert torch.allclose(getattr(full, f), getattr(chunked, f), atol=1e-12, rtol=0), f
     for i in range(3):
         one_mat = Material(**{k: getattr(mat, k)[i:i + 1] for k in ("albedo", "height", "normal", "ao")},
                            given=mat.given)

@@ -1,6 +1,12 @@
-"""Perspective-correct interpolation of the grid's attributes -> :class:`GBuffer`.
+"""From the z-buffer to surface attributes: :class:`Surface` (drawn pixels) and :class:`GBuffer`.
 
-Deferred shading works on these per-pixel buffers only (SCENE.md, "Buffers").
+Deferred shading works on the drawn pixels only (SCENE.md, "Buffers"). For
+the grid every attribute follows from the drawn triangle and the pixel's ray:
+the point is the intersection of the pixel-centre ray with the triangle's
+plane, which *is* the perspective-correct interpolation (the barycentrics of
+that point are those OpenGL interpolates varyings with); uv is an affine
+function of the point's x and z; barycentrics come from the point's position
+in the quad's xz footprint.
 """
 from __future__ import annotations
 
@@ -8,16 +14,45 @@ from dataclasses import dataclass
 
 import torch
 
-from .grid import Heightfield, triangle_corners
-from .raster import barycentrics
+from .grid import Heightfield
+from .raster import EMPTY
+
+
+@dataclass(frozen=True)
+class Surface:
+    """The drawn pixels of a chunk of B views, flattened and sorted by view.
+
+    Attributes:
+        index: ``(N,)`` int64 flat pixel index into ``(B, H, W)``.
+        view: ``(N,)`` int64 view of each pixel.
+        counts: pixels per view (a list of B ints).
+        tri_id: ``(N,)`` int64 triangle drawn.
+        depth: ``(N,)`` eye-space distance along the view axis.
+        position: ``(N, 3)`` world point.
+        uv: ``(N, 2)`` perspective-correct texture coordinates.
+        normal: ``(N, 3)`` unit interpolated vertex normal (+y for a flat grid or when not needed).
+        bary: ``(N, 3)`` barycentrics of the point in the triangle's corners (see :mod:`texrelief.grid`).
+        shape: ``(B, H, W)``.
+    """
+
+    index: torch.Tensor
+    view: torch.Tensor
+    counts: list
+    tri_id: torch.Tensor
+    depth: torch.Tensor
+    position: torch.Tensor
+    uv: torch.Tensor
+    normal: torch.Tensor
+    bary: torch.Tensor
+    shape: tuple
 
 
 @dataclass(frozen=True)
 class GBuffer:
-    """Per-pixel surface attributes of B views, channels-last.
+    """Per-pixel surface attributes of B views, channels-last (before parallax).
 
     Attributes:
-        mask: ``(B, H, W)`` bool, the surface is drawn (before parallax discard).
+        mask: ``(B, H, W)`` bool, the surface is drawn.
         depth: ``(B, H, W)`` eye-space distance along the view axis, world units; 0 where empty.
         position: ``(B, H, W, 3)`` world point drawn; 0 where empty.
         uv: ``(B, H, W, 2)`` perspective-correct texture coordinates; 0 where empty.
@@ -34,57 +69,94 @@ class GBuffer:
     tri_id: torch.Tensor
     bary: torch.Tensor
 
-    @property
-    def shape(self):
-        return tuple(self.mask.shape)
+    @staticmethod
+    def from_surface(s: Surface) -> "GBuffer":
+        b, h, w = s.shape
+        dev = s.depth.device
+
+        def img(v, c=None, fill=0):
+            shape = (b * h * w,) if c is None else (b * h * w, c)
+            out = torch.full(shape, fill, dtype=v.dtype, device=dev)
+            out[s.index] = v
+            return out.view(b, h, w) if c is None else out.view(b, h, w, c)
+
+        mask = torch.zeros(b * h * w, dtype=torch.bool, device=dev)
+        mask[s.index] = True
+        return GBuffer(mask=mask.view(b, h, w), depth=img(s.depth), position=img(s.position, 3), uv=img(s.uv, 2),
+                       normal=img(s.normal, 3), tri_id=img(s.tri_id, fill=-1), bary=img(s.bary, 3))
 
 
-def grid_gbuffer(hf: Heightfield, vnormals: torch.Tensor | None, tri_id: torch.Tensor, mask: torch.Tensor,
-                 mats: torch.Tensor, view_index: torch.Tensor | None = None) -> GBuffer:
-    """Interpolate the grid's attributes at the drawn triangles.
+def pixel_rays(cams, view: torch.Tensor, r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """Ray directions ``(N, 3)`` through pixel centres, scaled to unit length along the view axis."""
+    s, u, b = cams.basis()
+    ty = torch.tan(torch.deg2rad(cams.fov_y) / 2)
+    tx = ty * (cams.width / cams.height)
+    xn = (c.to(s.dtype) + 0.5) * (2.0 / cams.width) - 1
+    yn = 1 - (r.to(s.dtype) + 0.5) * (2.0 / cams.height)
+    return -b[view] + (xn * tx[view])[:, None] * s[view] + (yn * ty[view])[:, None] * u[view]
+
+
+def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: torch.Tensor) -> Surface:
+    """The drawn pixels of the grid and their attributes.
 
     Args:
-        hf: the grid; ``hf.y`` has M = 1 or B elements.
-        vnormals: ``(M, n+1, n+1, 3)`` vertex normals, or None for a flat grid (+y).
-        tri_id, mask: ``(B, H, W)`` from :func:`texrelief.raster.resolve`.
-        mats: ``(B, 4, 4)`` world-to-clip matrices of the views.
-        view_index: optional ``(B,)`` material element of each view (default: 0 if M = 1 else b).
+        hf: the grid (``hf.y`` with M = 1 or B elements).
+        vnormals: ``(M, n+1, n+1, 3)`` vertex normals, or None (normals +y).
+        cams: the B cameras the z-buffer was drawn for.
+        zbuf: ``(B * H * W,)`` from :func:`texrelief.render.rasterize_grid`.
     """
-    b, h, w = tri_id.shape
+    b, h, w = len(cams), cams.height, cams.width
     n = hf.n
     dt = hf.y.dtype
-    dev = hf.y.device
-    safe = tri_id.clamp(min=0).view(b, -1)
-    ci, cj = triangle_corners(n, safe)  # (B, P, 3)
-    m = hf.y.shape[0]
-    if view_index is None:
-        view_index = torch.arange(b, device=dev) if m > 1 else torch.zeros(b, dtype=torch.long, device=dev)
-    flat_idx = (view_index[:, None, None] * (n + 1) + ci) * (n + 1) + cj  # (B, P, 3)
-    x = hf.xz(cj)
-    z = hf.xz(ci)
-    y = hf.y.reshape(-1)[flat_idx]
-    pos = torch.stack([x, y, z], -1)  # (B, P, 3, 3): pixel, corner, xyz
-    rows = mats[:, [0, 1, 3]].to(dt)  # (B, 3, 4)
-    clip = torch.einsum("bkj,bpcj->bpck", rows[..., :3], pos) + rows[:, None, None, :, 3]
-    xs = (torch.arange(w, device=dev, dtype=dt) + 0.5) * (2.0 / w) - 1
-    ys = 1 - (torch.arange(h, device=dev, dtype=dt) + 0.5) * (2.0 / h)
-    px = xs.view(1, 1, w).expand(b, h, w).reshape(b, -1)
-    py = ys.view(1, h, 1).expand(b, h, w).reshape(b, -1)
-    lam, depth = barycentrics(clip, px, py)  # (B, P, 3), (B, P)
-    mk = mask.view(b, -1, 1)
-    lam = torch.where(mk, lam, torch.zeros_like(lam))
-    depth = torch.where(mask.view(b, -1), depth, torch.zeros_like(depth))
-    position = (lam[..., None] * pos).sum(-2)
-    u = cj.to(dt) / n
-    v = 1.0 - ci.to(dt) / n
-    uv = torch.stack([(lam * u).sum(-1), (lam * v).sum(-1)], -1)
+    index = (zbuf != EMPTY).nonzero()[:, 0]
+    key = zbuf[index]
+    tid = key & 0xFFFFFFFF
+    view = index // (h * w)
+    rc = index - view * (h * w)
+    r = rc // w
+    c = rc - r * w
+    counts = torch.bincount(view, minlength=b).tolist()
+    eye = cams.eye.to(dt)[view]
+    ray = pixel_rays(cams.to(dtype=dt), view, r, c)
+    q = tid // 2
+    half1 = (tid - 2 * q) == 1
+    i = q // n
+    j = q - i * n
+    m = view if hf.y.shape[0] > 1 else torch.zeros_like(view)
+    base = (m * (n + 1) + i) * (n + 1) + j
+    yf = hf.y.reshape(-1)
+    y00, y01, y10, y11 = yf[base], yf[base + 1], yf[base + n + 1], yf[base + n + 2]
+    d = 2.0 / n
+    x0 = j.to(dt) * d - 1
+    z0 = i.to(dt) * d - 1
+    # upward plane normal of triangle (v00, v01, v10) or (v01, v11, v10), and one of its corners
+    nx = torch.where(half1, y10 - y11, y00 - y01) * d
+    nz = torch.where(half1, y01 - y11, y00 - y10) * d
+    ny = torch.full_like(nx, d * d)
+    px = torch.where(half1, x0 + d, x0)
+    py = torch.where(half1, y01, y00)
+    num = (px - eye[:, 0]) * nx + (py - eye[:, 1]) * ny + (z0 - eye[:, 2]) * nz
+    den = ray[:, 0] * nx + ray[:, 1] * ny + ray[:, 2] * nz
+    ok = den.abs() > 1e-30
+    t = num / torch.where(ok, den, torch.ones_like(den))
+    zdepth = (key >> 32).to(torch.int32).view(torch.float32).to(dt)  # the rasterizer's depth (edge-on fallback)
+    t = torch.where(ok, t, zdepth)
+    pos = eye + t[:, None] * ray
+    uv = torch.stack([(pos[:, 0] + 1) * 0.5, (1 - pos[:, 2]) * 0.5], -1)
+    fx = (pos[:, 0] - x0) / d
+    fz = (pos[:, 2] - z0) / d
+    # barycentrics in the triangle's corner order: (v00, v01, v10) or (v01, v11, v10)
+    bary = torch.where(half1[:, None], torch.stack([1 - fz, fx + fz - 1, 1 - fx], -1),
+                       torch.stack([1 - fx - fz, fx, fz], -1))
     if vnormals is None:
-        nrm = torch.zeros_like(position)
-        nrm[..., 1] = 1.0
+        nrm = torch.zeros_like(pos)
+        nrm[:, 1] = 1
     else:
-        vn = vnormals.reshape(-1, 3)[flat_idx]  # (B, P, 3, 3)
-        nrm = torch.nn.functional.normalize((lam[..., None] * vn).sum(-2), dim=-1)
-    nrm = torch.where(mk, nrm, torch.zeros_like(nrm))
-    return GBuffer(mask=mask, depth=depth.view(b, h, w), position=position.view(b, h, w, 3),
-                   uv=uv.view(b, h, w, 2), normal=nrm.view(b, h, w, 3), tri_id=tri_id,
-                   bary=lam.view(b, h, w, 3))
+        vf = vnormals.reshape(-1, 3)
+        c0 = torch.where(half1, base + 1, base)
+        c1 = torch.where(half1, base + n + 2, base + 1)
+        c2 = base + n + 1
+        nrm = torch.nn.functional.normalize(bary[:, 0:1] * vf[c0] + bary[:, 1:2] * vf[c1] + bary[:, 2:3] * vf[c2],
+                                            dim=-1)
+    return Surface(index=index, view=view, counts=counts, tri_id=tid, depth=t, position=pos, uv=uv, normal=nrm,
+                   bary=bary, shape=(b, h, w))

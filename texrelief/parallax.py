@@ -1,8 +1,10 @@
 """Parallax mapping on the flat surface (SCENE.md, "Parallax mapping").
 
-All functions take ``uv (B, H, W, 2)``, the tangent-space view vector
-``v_t (B, H, W, 3)`` (unit, from the point to the eye) and the wrap-padded
-height map, and return the shifted ``uv'`` (B, H, W, 2). The relief rises above
+All functions take ``uv (..., 2)``, the tangent-space view vector
+``v_t (..., 3)`` (unit, from the point to the eye) and ``height``, a callable
+that fetches the height map at ``uv (..., 2)`` -> ``(..., 1)`` (bilinear,
+repeat: a :class:`~texrelief.sampling.PointSampler`), and return the shifted
+``uv' (..., 2)``. The relief rises above
 the base plane: a relief of world height ``H`` seen along the ray meets the
 base shifted by ``H * v_t.xy / v_t.z`` world units, ``/ 2`` in uv.
 """
@@ -10,7 +12,9 @@ from __future__ import annotations
 
 import torch
 
-from .sampling import PaddedMap, sample
+from typing import Callable
+
+HeightFetch = Callable[[torch.Tensor], torch.Tensor]
 
 MODES = ("none", "offset", "offset_limited", "steep", "occlusion", "relief")
 RELIEF_BISECTIONS = 8
@@ -25,9 +29,9 @@ def tangent_view(eye: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
     """``v_t = (v.T, v.B, v.N)`` with T = +x, B = -z, N = +y; ``v = normalize(eye - p)``.
 
     Args:
-        eye: ``(B, 3)`` camera positions; position: ``(B, H, W, 3)`` world points.
+        eye: camera positions broadcastable to ``position (..., 3)`` world points.
     """
-    v = torch.nn.functional.normalize(eye[:, None, None, :] - position, dim=-1, eps=1e-20)
+    v = torch.nn.functional.normalize(eye - position, dim=-1, eps=1e-20)
     return torch.stack([v[..., 0], -v[..., 2], v[..., 1]], -1)
 
 
@@ -38,14 +42,14 @@ def _per_height(v_t: torch.Tensor) -> torch.Tensor:
     return v_t[..., :2] / (2 * vz)
 
 
-def offset(uv, v_t, height: PaddedMap, scale: float, divide: bool = True) -> torch.Tensor:
+def offset(uv, v_t, height: HeightFetch, scale: float, divide: bool = True) -> torch.Tensor:
     """Report eq. 7: ``uv + s h(uv) v_t.xy / (2 v_t.z)``; ``divide=False`` drops the ``/ v_t.z``."""
-    h = sample(height, uv)  # (B, H, W, 1)
+    h = height(uv)  # (..., 1)
     d = _per_height(v_t) if divide else v_t[..., :2] / 2
     return uv + scale * h * d
 
 
-def march(uv, v_t, height: PaddedMap, scale: float, layers: int, refine: str = "none") -> torch.Tensor:
+def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str = "none") -> torch.Tensor:
     """Steep (``refine='none'``), occlusion (``'linear'``) and relief (``'bisect'``) parallax.
 
     The ray is sampled at heights ``H_k = s (1 - k / n)``, k = 0..n, at
@@ -64,7 +68,7 @@ def march(uv, v_t, height: PaddedMap, scale: float, layers: int, refine: str = "
     first = torch.zeros_like(found)             # the hit is at k = 0
     for k in range(n + 1):
         hk = scale * (1.0 - k / n)
-        surf = scale * sample(height, uv + hk * d)
+        surf = scale * height(uv + hk * d)
         gap = hk - surf
         hit = (gap <= tol) if k < n else torch.ones_like(found)
         new = hit & ~found
@@ -90,7 +94,7 @@ def march(uv, v_t, height: PaddedMap, scale: float, layers: int, refine: str = "
         lo, hi = h_above, h_hit  # lo above the surface, hi on or below it
         for _ in range(RELIEF_BISECTIONS):
             mid = 0.5 * (lo + hi)
-            below = mid <= scale * sample(height, uv + mid * d) + tol
+            below = mid <= scale * height(uv + mid * d) + tol
             hi = torch.where(below, mid, hi)
             lo = torch.where(below, lo, mid)
         hstar = 0.5 * (lo + hi)
@@ -100,7 +104,7 @@ def march(uv, v_t, height: PaddedMap, scale: float, layers: int, refine: str = "
     return uv + hstar * d
 
 
-def parallax_uv(mode: str, uv, v_t, height: PaddedMap, scale: float, layers: int = 32) -> torch.Tensor:
+def parallax_uv(mode: str, uv, v_t, height: HeightFetch, scale: float, layers: int = 32) -> torch.Tensor:
     """Dispatch on the SCENE.md ``parallax.mode``."""
     if mode == "none":
         return uv
@@ -118,5 +122,5 @@ def parallax_uv(mode: str, uv, v_t, height: PaddedMap, scale: float, layers: int
 
 
 def inside_unit_square(uv: torch.Tensor) -> torch.Tensor:
-    """``(B, H, W)`` bool: ``uv'`` lies in [0, 1]^2 (kept by ``discard``)."""
+    """``(...)`` bool: ``uv'`` lies in [0, 1]^2 (kept by ``discard``)."""
     return ((uv >= 0) & (uv <= 1)).all(-1)

@@ -12,11 +12,11 @@ import torch
 
 from ._checks import TexreliefError
 from .cameras import Cameras
-from .gbuffer import GBuffer, grid_gbuffer
+from .gbuffer import GBuffer, Surface, grid_surface
 from .grid import Heightfield, block_triangles_clip, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
-from .raster import new_zbuffer, rasterize_clip, resolve
-from .sampling import PaddedMap, prepare, sample
+from .raster import new_zbuffer, rasterize_clip
+from .sampling import PaddedMap, PointSampler, prepare
 from .scene import Scene
 from .shading import decode_normal, phong, shading_normal
 
@@ -81,38 +81,50 @@ class _Prepared:
     def __init__(self, scene: Scene, device, dtype):
         mat = scene.material.to(device=device, dtype=dtype)
         self.m = mat.batch_size
-        self.albedo = prepare(mat.albedo)
-        self.height = prepare(mat.height)
-        self.normal = prepare(mat.normal) if scene.normal == "map" else None
-        self.ao = prepare(mat.ao) if scene.ao else None
         self.flip_green = mat.flip_green
+        self.height = prepare(mat.height)
+        # maps fetched together at uv' are packed into one texture when their sizes agree
+        names = ["albedo"] + (["normal"] if scene.normal == "map" else []) + (["ao"] if scene.ao else [])
+        self.groups = []  # (PaddedMap, [(name, first channel, channels)])
+        for name in names:
+            t = getattr(mat, name)
+            for g in self.groups:
+                if tuple(g[0].shape[2:]) == tuple(t.shape[2:]) and g[0].shape[0] == t.shape[0]:
+                    g[1].append((name, g[0].shape[1], t.shape[1]))
+                    g[0] = torch.cat([g[0], t], 1)
+                    break
+            else:
+                self.groups.append([t, [(name, 0, t.shape[1])]])
+        self.groups = [(prepare(t), layout) for t, layout in self.groups]
         displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given
         self.hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype)
         self.vnormals = vertex_normals(self.hf) if (displaced and scene.normal == "geometry") else None
 
 
-def _take(pm: PaddedMap | None, sl: slice):
-    if pm is None or pm.data.shape[0] == 1:
+def _take(pm: PaddedMap, sl: slice) -> PaddedMap:
+    if pm.data.shape[0] == 1:
         return pm
     return PaddedMap(pm.data[sl], pm.h, pm.w)
 
 
-def rasterize_grid(hf: Heightfield, cameras: Cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK):
-    """Z-buffer the grid for every camera -> ``(tri_id, mask)``, each ``(B, H, W)``.
+def rasterize_grid(hf: Heightfield, cameras: Cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK,
+                   zbuf: torch.Tensor | None = None) -> torch.Tensor:
+    """Z-buffer ``(B * H * W,)`` int64 of the grid for every camera (see :mod:`texrelief.raster`).
 
     The grid is streamed in blocks of quad rows, so memory is bounded by the
     block and the image, whatever the grid size.
     """
     b, h, w = len(cameras), cameras.height, cameras.width
     mats = cameras.full_matrix().to(hf.y.dtype)
-    zbuf = new_zbuffer(b, h, w, hf.y.device)
+    if zbuf is None:
+        zbuf = new_zbuffer(b, h, w, hf.y.device)
     n = hf.n
     rows = max(1, triangles_per_block // max(1, 2 * n * b))
     for r0 in range(0, n, rows):
         r1 = min(n, r0 + rows)
         tri = block_triangles_clip(hf, mats, r0, r1)
         rasterize_clip(tri, h, w, zbuf, id_offset=2 * r0 * n)
-    return resolve(zbuf, b, h, w)
+    return zbuf
 
 
 def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: int | None = None,
@@ -164,9 +176,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
                 progress(sl.stop, b)
     if len(parts) == 1:
         return parts[0]
-    fields = {}
-    for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
-        fields[f] = torch.cat([getattr(p, f) for p in parts], 0)
+    fields = {f: torch.cat([getattr(p, f) for p in parts], 0)
+              for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao")}
     gb = None
     if keep_gbuffer:
         gb = GBuffer(**{k: torch.cat([getattr(p.gbuffer, k) for p in parts], 0) for k in GBuffer.__dataclass_fields__})
@@ -178,36 +189,81 @@ def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_
     if hf.y.shape[0] > 1:
         hf = Heightfield(hf.n, hf.y[sl])
     vn = prep.vnormals[sl] if (prep.vnormals is not None and prep.vnormals.shape[0] > 1) else prep.vnormals
-    tri_id, mask = rasterize_grid(hf, cams)
-    gb = grid_gbuffer(hf, vn, tri_id, mask, cams.full_matrix())
-    return shade(scene, prep, cams, gb, sl, keep_gbuffer)
+    zbuf = rasterize_grid(hf, cams)
+    surf = grid_surface(hf, vn, cams, zbuf)
+    out = shade(scene, prep, cams, surf, sl)
+    gb = GBuffer.from_surface(surf) if keep_gbuffer else None
+    return _assemble(scene, surf, out, gb)
 
 
-def shade(scene: Scene, prep: _Prepared, cams: Cameras, gb: GBuffer, sl: slice, keep_gbuffer: bool) -> RenderResult:
-    """Deferred shading of one chunk of views from its G-buffer."""
-    mask = gb.mask
-    uv = gb.uv
+def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice) -> dict:
+    """Deferred shading of the drawn pixels: parallax and discard, maps, shading normal, Phong.
+
+    Returns the per-pixel ``(N, C)`` results and ``keep (N,)`` (False where discarded).
+    """
+    uv = surf.uv
+    eye = cams.eye.to(uv.dtype)[surf.view]
     mode = scene.parallax.mode
+    keep = None
     if mode != "none":
-        v_t = tangent_view(cams.eye, gb.position)
-        uv = parallax_uv(mode, uv, v_t, _take(prep.height, sl), scene.height_scale, scene.parallax.layers)
+        v_t = tangent_view(eye, surf.position)
+        height = PointSampler(_take(prep.height, sl), surf.counts)
+        uv = parallax_uv(mode, uv, v_t, height, scale=scene.height_scale, layers=scene.parallax.layers)
         if scene.parallax.discard:
-            mask = mask & inside_unit_square(uv)
-    albedo = sample(_take(prep.albedo, sl), uv)
-    tn = decode_normal(sample(_take(prep.normal, sl), uv), prep.flip_green) if prep.normal is not None else None
-    ao = sample(_take(prep.ao, sl), uv) if prep.ao is not None else torch.ones_like(albedo[..., :1])
-    n = shading_normal(scene.normal, gb.normal, tn)
+            keep = inside_unit_square(uv)
+    maps = {}
+    for pm, layout in prep.groups:
+        vals = PointSampler(_take(pm, sl), surf.counts)(uv)
+        for name, c0, c in layout:
+            maps[name] = vals[:, c0:c0 + c]
+    albedo = maps["albedo"]
+    ao = maps.get("ao")
+    tn = decode_normal(maps["normal"], prep.flip_green) if "normal" in maps else None
+    n = shading_normal(scene.normal, surf.normal, tn)
     ph = scene.phong
-    rgb = phong(gb.position, n, albedo, cams.eye, [lt.as_shading() for lt in scene.lights], ph.ka, ph.kd, ph.ks,
-                ph.shininess, ao=ao, model=ph.model)
-    m = mask[..., None]
-    bg = torch.tensor(scene.background, dtype=rgb.dtype, device=rgb.device)
-    rgb = torch.where(m, rgb, bg.expand_as(rgb))
+    lights = [(k, _per_pixel(v, surf.view), _per_pixel(c, surf.view)) for k, v, c in
+              (lt.as_shading() for lt in scene.lights)]
+    rgb = phong(surf.position, n, albedo, eye, lights, ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model)
+    if ao is None:
+        ao = torch.ones_like(albedo[:, :1])
+    return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}
 
-    def chw(t):
-        return torch.where(m, t, torch.zeros_like(t)).permute(0, 3, 1, 2)
 
-    zero = torch.zeros_like(gb.depth)
-    return RenderResult(rgb=rgb.permute(0, 3, 1, 2), mask=mask, depth=torch.where(mask, gb.depth, zero),
-                        position=chw(gb.position), normal=chw(n), uv=chw(uv), albedo=chw(albedo),
-                        ao=torch.where(mask, ao[..., 0], zero), gbuffer=gb if keep_gbuffer else None)
+def _per_pixel(v, view):
+    """A light vector/colour: ``(3,)`` as is, or ``(B, 3)`` per view -> ``(N, 3)``."""
+    t = torch.as_tensor(v)
+    return t[view] if t.dim() == 2 else v
+
+
+def _assemble(scene: Scene, surf: Surface, out: dict, gb) -> RenderResult:
+    """Scatter the drawn pixels' results into ``(B, C, H, W)`` images (background elsewhere)."""
+    b, h, w = surf.shape
+    index, view = surf.index, surf.view
+    depth, pos = surf.depth, surf.position
+    keep = out["keep"]
+    vals = {k: out[k] for k in ("rgb", "uv", "normal", "albedo", "ao")}
+    if keep is not None:
+        index, view, depth, pos = index[keep], view[keep], depth[keep], pos[keep]
+        vals = {k: v[keep] for k, v in vals.items()}
+    rc = index - view * (h * w)
+    dev, dt = depth.device, depth.dtype
+
+    def chw(v, fill=None):
+        c = v.shape[1]
+        if fill is None:
+            img = torch.zeros(b, c, h * w, dtype=dt, device=dev)
+        else:
+            img = torch.tensor(fill, dtype=dt, device=dev).view(1, c, 1).repeat(b, 1, h * w)
+        img[view, :, rc] = v
+        return img.view(b, c, h, w)
+
+    def single(v):
+        img = torch.zeros(b * h * w, dtype=dt, device=dev)
+        img[index] = v
+        return img.view(b, h, w)
+
+    mask = torch.zeros(b * h * w, dtype=torch.bool, device=dev)
+    mask[index] = True
+    return RenderResult(rgb=chw(vals["rgb"], scene.background), mask=mask.view(b, h, w), depth=single(depth),
+                        position=chw(pos), normal=chw(vals["normal"]), uv=chw(vals["uv"]),
+                        albedo=chw(vals["albedo"]), ao=single(vals["ao"][:, 0]), gbuffer=gb)

@@ -74,3 +74,46 @@ def sample(pm: PaddedMap, uv: torch.Tensor) -> torch.Tensor:
 def sample_map(tex: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     """:func:`sample` on an unpadded map ``(M, C, h, w)``."""
     return sample(prepare(tex), uv)
+
+
+class PointSampler:
+    """Fetch a map at scattered points ``uv (N, 2)`` -> ``(N, C)``.
+
+    The points are the drawn pixels of a chunk of views, sorted by view;
+    ``counts`` (one per view) says how many belong to each, so that a batch of
+    per-view maps (M = B) is sampled view by view. A shared map (M = 1) is
+    sampled in one ``grid_sample`` call, split along the batch dimension (the
+    only one grid_sample parallelises over) into one piece per thread.
+    """
+
+    def __init__(self, pm: PaddedMap, counts: list | None = None, pieces: int | None = None):
+        self.pm = pm
+        self.counts = counts
+        self.pieces = pieces if pieces is not None else max(1, torch.get_num_threads())
+
+    def __call__(self, uv: torch.Tensor) -> torch.Tensor:
+        pm = self.pm
+        data = pm.data if pm.data.dtype == uv.dtype else pm.data.to(uv.dtype)
+        n = uv.shape[0]
+        c = data.shape[1]
+        if n == 0:
+            return uv.new_zeros(0, c)
+        grid = uv_to_grid(uv, pm.h, pm.w)
+        if data.shape[0] == 1:
+            p = self.pieces if n >= 4096 * self.pieces else 1
+            per = -(-n // p)
+            if per * p != n:
+                grid = torch.cat([grid, grid.new_zeros(per * p - n, 2)])
+            out = F.grid_sample(data.expand(p, -1, -1, -1), grid.view(p, per, 1, 2), mode="bilinear",
+                                padding_mode="border", align_corners=False)  # (p, C, per, 1)
+            return out.permute(0, 2, 3, 1).reshape(p * per, c)[:n]
+        if self.counts is None or len(self.counts) != data.shape[0]:
+            raise ValueError("PointSampler: a per-view map needs the per-view point counts")
+        outs, s = [], 0
+        for m, k in enumerate(self.counts):
+            if k:
+                g = grid[s:s + k].view(1, k, 1, 2)
+                outs.append(F.grid_sample(data[m:m + 1], g, mode="bilinear", padding_mode="border",
+                                          align_corners=False).view(c, k).t())
+            s += k
+        return torch.cat(outs) if outs else uv.new_zeros(0, c)

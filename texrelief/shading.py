@@ -15,13 +15,13 @@ def tbn_to_world(n_t: torch.Tensor) -> torch.Tensor:
 
 
 def shading_normal(mode: str, geometry_normal: torch.Tensor, tangent_normal: torch.Tensor | None) -> torch.Tensor:
-    """The world shading normal ``(B, H, W, 3)``.
+    """The world shading normal ``(..., 3)``.
 
     Args:
         mode: ``flat`` (+y everywhere), ``geometry`` (interpolated vertex normals)
             or ``map`` (tangent normal through the flat TBN frame).
-        geometry_normal: ``(B, H, W, 3)`` from the G-buffer.
-        tangent_normal: ``(B, H, W, 3)`` sampled *encoded* normal map (needed for ``map``).
+        geometry_normal: ``(..., 3)`` from the G-buffer.
+        tangent_normal: ``(..., 3)`` decoded tangent normal (needed for ``map``).
     """
     if mode == "flat":
         n = torch.zeros_like(geometry_normal)
@@ -63,28 +63,28 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
     """Report equations 1-4 with the AO map on the ambient term.
 
     Args:
-        position, normal, albedo: ``(B, H, W, 3)``; normal unit length.
-        eye: ``(B, 3)`` camera positions.
-        lights: list of ``(kind, vector (3,) or (B, 3), color (3,) or (B, 3))``; kind ``point``
+        position, normal, albedo: ``(..., 3)``; normal unit length.
+        eye: camera positions broadcastable to ``(..., 3)``.
+        lights: list of ``(kind, vector, color)``, each broadcastable to ``(..., 3)``; kind ``point``
             (vector = position) or ``directional`` (vector = direction the light travels).
-        ka, kd, ks, shininess: Phong constants (floats or tensors broadcastable to ``(B, H, W, 1)``).
-        ao: ``(B, H, W, 1)`` ambient occlusion or None (1).
+        ka, kd, ks, shininess: Phong constants (floats or tensors broadcastable to ``(..., 1)``).
+        ao: ``(..., 1)`` ambient occlusion or None (1).
         model: ``phong`` (r . v) or ``blinn`` (n . h with h = normalize(u_L + v)).
 
     Returns:
-        ``(B, H, W, 3)`` colour clamped to [0, 1].
+        ``(..., 3)`` colour clamped to [0, 1].
     """
-    v = torch.nn.functional.normalize(eye[:, None, None, :] - position, dim=-1, eps=1e-20)
+    v = torch.nn.functional.normalize(eye - position, dim=-1, eps=1e-20)
     ia = ka if ao is None else ka * ao
     diffuse = torch.zeros_like(albedo)
     spec = torch.zeros_like(albedo)
     for kind, vec, color in lights:
-        vec = torch.as_tensor(vec, dtype=position.dtype, device=position.device).reshape(-1, 3)
-        col = torch.as_tensor(color, dtype=position.dtype, device=position.device).reshape(-1, 1, 1, 3)
+        vec = torch.as_tensor(vec, dtype=position.dtype, device=position.device)
+        col = torch.as_tensor(color, dtype=position.dtype, device=position.device)
         if kind == "point":
-            ul = torch.nn.functional.normalize(vec[:, None, None, :] - position, dim=-1, eps=1e-20)
+            ul = torch.nn.functional.normalize(vec - position, dim=-1, eps=1e-20)
         else:
-            ul = torch.nn.functional.normalize(-vec, dim=-1)[:, None, None, :].expand_as(position)
+            ul = torch.nn.functional.normalize(-vec, dim=-1).expand_as(position)
         ndl = (normal * ul).sum(-1, keepdim=True)
         if model == "blinn":
             hv = torch.nn.functional.normalize(ul + v, dim=-1, eps=1e-20)
