@@ -79,47 +79,67 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _screen_bbox(tri: torch.Tensor, h: int, w: int):
-    """Pixel rows/cols ``[r0, r1] x [c0, c1]`` that may hold centres of the near-clipped triangle."""
-    xs, ys, ws = tri[..., 0], tri[..., 1], tri[..., 2]  # (T, 3)
-    big = torch.finfo(tri.dtype).max
+    """Pixel rows/cols ``[r0, r1] x [c0, c1]`` that may hold centres of the near-clipped triangle.
+
+    (Empty when ``r1 < r0`` or ``c1 < c0``.) Triangles wholly in front of the near
+    plane take the box of their projected corners; the few that cross it take the
+    box of the corners in front and of the points where their edges cross it.
+    """
+    xs, ys, ws = tri.unbind(-1)  # (T, 3) each
     front = ws >= NEAR
-    safe_w = torch.where(front, ws, torch.ones_like(ws))
-    px = torch.where(front, xs / safe_w, torch.full_like(xs, big))
-    py = torch.where(front, ys / safe_w, torch.full_like(ys, big))
-    nx = torch.where(front, xs / safe_w, torch.full_like(xs, -big))
-    ny = torch.where(front, ys / safe_w, torch.full_like(ys, -big))
-    lo_x, lo_y, hi_x, hi_y = [px.amin(-1)], [py.amin(-1)], [nx.amax(-1)], [ny.amax(-1)]
-    for a, b in ((0, 1), (1, 2), (2, 0)):  # edges crossing the near plane
-        wa, wb = ws[..., a], ws[..., b]
-        cross = (wa - NEAR) * (wb - NEAR) < 0
-        t = torch.where(cross, (NEAR - wa) / torch.where(cross, wb - wa, torch.ones_like(wa)), torch.zeros_like(wa))
-        ix = (xs[..., a] + t * (xs[..., b] - xs[..., a])) / NEAR
-        iy = (ys[..., a] + t * (ys[..., b] - ys[..., a])) / NEAR
-        lo_x.append(torch.where(cross, ix, torch.full_like(ix, big)))
-        lo_y.append(torch.where(cross, iy, torch.full_like(iy, big)))
-        hi_x.append(torch.where(cross, ix, torch.full_like(ix, -big)))
-        hi_y.append(torch.where(cross, iy, torch.full_like(iy, -big)))
-    xmin = torch.stack(lo_x, -1).amin(-1)
-    xmax = torch.stack(hi_x, -1).amax(-1)
-    ymin = torch.stack(lo_y, -1).amin(-1)
-    ymax = torch.stack(hi_y, -1).amax(-1)
+    all_front = front.all(-1)
+    ws_safe = torch.where(front, ws, torch.ones_like(ws))
+    qx, qy = xs / ws_safe, ys / ws_safe
+    xmin, xmax = qx.amin(-1), qx.amax(-1)
+    ymin, ymax = qy.amin(-1), qy.amax(-1)
+    crossing = (~all_front).nonzero()[:, 0]
+    if crossing.numel():
+        big = torch.finfo(tri.dtype).max
+        cx, cy, cw, cf = xs[crossing], ys[crossing], ws[crossing], front[crossing]
+        px, py = qx[crossing], qy[crossing]
+        lo_x = [torch.where(cf, px, torch.full_like(px, big))]
+        hi_x = [torch.where(cf, px, torch.full_like(px, -big))]
+        lo_y = [torch.where(cf, py, torch.full_like(py, big))]
+        hi_y = [torch.where(cf, py, torch.full_like(py, -big))]
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            wa, wb = cw[:, i], cw[:, j]
+            cross = (wa - NEAR) * (wb - NEAR) < 0
+            t = torch.where(cross, (NEAR - wa) / torch.where(cross, wb - wa, torch.ones_like(wa)),
+                            torch.zeros_like(wa))
+            ix = (cx[:, i] + t * (cx[:, j] - cx[:, i])) / NEAR
+            iy = (cy[:, i] + t * (cy[:, j] - cy[:, i])) / NEAR
+            lo_x.append(torch.where(cross, ix, torch.full_like(ix, big))[:, None])
+            hi_x.append(torch.where(cross, ix, torch.full_like(ix, -big))[:, None])
+            lo_y.append(torch.where(cross, iy, torch.full_like(iy, big))[:, None])
+            hi_y.append(torch.where(cross, iy, torch.full_like(iy, -big))[:, None])
+        xmin[crossing] = torch.cat(lo_x, -1).amin(-1)
+        xmax[crossing] = torch.cat(hi_x, -1).amax(-1)
+        ymin[crossing] = torch.cat(lo_y, -1).amin(-1)
+        ymax[crossing] = torch.cat(hi_y, -1).amax(-1)
     # pixel c has its centre at x_ndc = 2 (c + 0.5) / W - 1; row r at y_ndc = 1 - 2 (r + 0.5) / H.
     # A small margin keeps centres on the box edge; the edge functions decide exactly.
     eps = 1e-3
-    cmin = ((xmin + 1) * (w / 2) - 0.5 - eps).clamp(-1, w)
-    cmax = ((xmax + 1) * (w / 2) - 0.5 + eps).clamp(-1, w)
-    rmin = ((1 - ymax) * (h / 2) - 0.5 - eps).clamp(-1, h)
-    rmax = ((1 - ymin) * (h / 2) - 0.5 + eps).clamp(-1, h)
-    c0 = torch.ceil(cmin).long().clamp(0, w - 1)
-    c1 = torch.floor(cmax).long().clamp(max=w - 1)
-    r0 = torch.ceil(rmin).long().clamp(0, h - 1)
-    r1 = torch.floor(rmax).long().clamp(max=h - 1)
+    c0 = torch.ceil(((xmin + 1) * (w / 2) - 0.5 - eps).clamp(-1, w)).long().clamp(0, w - 1)
+    c1 = torch.floor(((xmax + 1) * (w / 2) - 0.5 + eps).clamp(-1, w)).long().clamp(max=w - 1)
+    r0 = torch.ceil(((1 - ymax) * (h / 2) - 0.5 - eps).clamp(-1, h)).long().clamp(0, h - 1)
+    r1 = torch.floor(((1 - ymin) * (h / 2) - 0.5 + eps).clamp(-1, h)).long().clamp(max=h - 1)
     return r0, r1, c0, c1
+
+
+#: boxes up to DENSE_MAX x DENSE_MAX pixels are tested as dense blocks, grouped by power-of-two size
+DENSE_MAX = 16
+_LEVELS = (1, 2, 4, 8, 16)
 
 
 def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_offset: int = 0,
                    candidate_chunk: int = CANDIDATE_CHUNK) -> None:
     """Rasterize triangles into ``zbuf`` in place.
+
+    Small triangles (the common case) are tested as dense blocks of candidate
+    pixels, grouped by power-of-two box size, with their per-triangle data
+    broadcast rather than gathered; larger ones enumerate exactly the pixels of
+    their box. Both evaluate the same expression for a pixel, so the result does
+    not depend on the path.
 
     Args:
         tri: ``(B, T, 3, 3)`` clip-space (x, y, w) of T triangles for each of B views.
@@ -131,64 +151,133 @@ def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_off
     flat = tri.reshape(b * t, 3, 3)
     e, det = edge_functions(flat)
     r0, r1, c0, c1 = _screen_bbox(flat, h, w)
-    nr = (r1 - r0 + 1).clamp(min=0)
-    nc = (c1 - c0 + 1).clamp(min=0)
-    count = nr * nc
-    keep = (count > 0) & (det != 0) & torch.isfinite(det)
+    nr = r1 - r0 + 1
+    nc = c1 - c0 + 1
+    keep = (nr > 0) & (nc > 0) & (det != 0) & torch.isfinite(det)
     idx = keep.nonzero()[:, 0]
     if idx.numel() == 0:
         return
-    sgn = torch.sign(det[idx])
-    e = e[idx] * sgn[:, None, None]  # covered <=> every b_k >= 0
-    adet = det[idx].abs()
-    # tie rule for centres exactly on an edge: keep the edge whose (a, b) is "left/top"
+    det = det[idx]
+    e = e[idx] * torch.sign(det)[:, None, None]  # covered <=> every b_k >= 0
+    # a centre exactly on an edge goes to the side whose edge normal (a, b) is "left/top":
+    # b_k > thr_k with thr_k = 0, or -tiny (i.e. b_k >= 0) on those edges. A shared edge has
+    # exactly negated coefficients, so exactly one of its two triangles takes the pixel.
     ea, eb = e[..., 0], e[..., 1]
-    tie = (ea > 0) | ((ea == 0) & (eb > 0))  # (K, 3)
+    tie = (ea > 0) | ((ea == 0) & (eb > 0))
+    thr = torch.where(tie, torch.tensor(-torch.finfo(e.dtype).tiny, dtype=e.dtype, device=e.device),
+                      torch.tensor(0.0, dtype=e.dtype, device=e.device))
     view = idx // t
-    tid = (idx - view * t) + id_offset
-    r0, c0, nc, count = r0[idx], c0[idx], nc[idx], count[idx]
-    base_pix = view * (h * w)
-    xs = (torch.arange(w, device=tri.device, dtype=tri.dtype) + 0.5) * (2.0 / w) - 1
-    ys = 1 - (torch.arange(h, device=tri.device, dtype=tri.dtype) + 0.5) * (2.0 / h)
+    tri_data = _TriangleData(e=e, thr=thr, adet=det.abs(), tid=(idx - view * t) + id_offset,
+                             base=view * (h * w), r0=r0[idx], c0=c0[idx], nr=nr[idx], nc=nc[idx])
+    # size class of each box: (level of its width, level of its height), or "large"
+    lw = sum((tri_data.nc > lv).long() for lv in _LEVELS)  # 0..4 dense, 5 large
+    lh = sum((tri_data.nr > lv).long() for lv in _LEVELS)
+    large = (lw == len(_LEVELS)) | (lh == len(_LEVELS))
+    cls = torch.where(large, torch.full_like(lw, len(_LEVELS) ** 2), lw * len(_LEVELS) + lh)
+    tri_data = tri_data.take(torch.argsort(cls, stable=True))  # classes now contiguous
+    counts = torch.bincount(cls, minlength=len(_LEVELS) ** 2 + 1).tolist()
+    start = 0
+    for c, cnt in enumerate(counts):
+        if cnt == 0:
+            continue
+        if c == len(_LEVELS) ** 2:
+            _rasterize_large(tri_data.slice(start, start + cnt), h, w, zbuf, candidate_chunk)
+        else:
+            bw, bh = _LEVELS[c // len(_LEVELS)], _LEVELS[c % len(_LEVELS)]
+            per = max(1, candidate_chunk // (bw * bh))
+            for k0 in range(start, start + cnt, per):
+                _rasterize_dense(tri_data.slice(k0, min(k0 + per, start + cnt)), bh, bw, h, w, zbuf)
+        start += cnt
+
+
+@dataclass
+class _TriangleData:
+    """Per-triangle set-up of the kept triangles (sign-normalised edge functions, box, ids)."""
+
+    e: torch.Tensor      # (K, 3, 3)
+    thr: torch.Tensor    # (K, 3)
+    adet: torch.Tensor   # (K,)
+    tid: torch.Tensor    # (K,) triangle id
+    base: torch.Tensor   # (K,) first pixel of the triangle's view in the z-buffer
+    r0: torch.Tensor
+    c0: torch.Tensor
+    nr: torch.Tensor
+    nc: torch.Tensor
+
+    def take(self, i: torch.Tensor) -> "_TriangleData":
+        return _TriangleData(**{k: v[i] for k, v in self.__dict__.items()})
+
+    def slice(self, a: int, b: int) -> "_TriangleData":
+        return _TriangleData(**{k: v[a:b] for k, v in self.__dict__.items()})
+
+
+def _rasterize_dense(td: _TriangleData, bh: int, bw: int, h: int, w: int, zbuf: torch.Tensor) -> None:
+    """Test every pixel of a ``bh x bw`` block at each triangle's box corner."""
+    dev = td.e.device
+    dt = td.e.dtype
+    dc = torch.arange(bw, device=dev)
+    dr = torch.arange(bh, device=dev)
+    cols = td.c0[:, None] + dc  # (K, bw)
+    rows = td.r0[:, None] + dr  # (K, bh)
+    ok_c = dc < td.nc[:, None]
+    ok_r = dr < td.nr[:, None]
+    cols = torch.where(ok_c, cols, td.c0[:, None])
+    rows = torch.where(ok_r, rows, td.r0[:, None])
+    px = (cols.to(dt) + 0.5) * (2.0 / w) - 1  # (K, bw)
+    py = 1 - (rows.to(dt) + 0.5) * (2.0 / h)  # (K, bh)
+    e = td.e
+    inside = ok_r[:, :, None] & ok_c[:, None, :]
+    s = None
+    for k in range(3):
+        bk = e[:, k, 0, None, None] * px[:, None, :] + e[:, k, 1, None, None] * py[:, :, None] + e[:, k, 2, None, None]
+        inside &= bk > td.thr[:, k, None, None]
+        s = bk if s is None else s + bk
+    inside &= s > 0
+    depth = td.adet[:, None, None] / s
+    inside &= (depth >= NEAR) & (depth <= FAR)
+    key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | td.tid[:, None, None]
+    key = torch.where(inside, key, torch.full_like(key, EMPTY))
+    pix = td.base[:, None, None] + rows[:, :, None] * w + cols[:, None, :]
+    zbuf.scatter_reduce_(0, pix.reshape(-1), key.reshape(-1), reduce="amin")
+
+
+def _rasterize_large(td: _TriangleData, h: int, w: int, zbuf: torch.Tensor, candidate_chunk: int) -> None:
+    """Enumerate exactly the pixels of each (large) box, in ranges of ``candidate_chunk``."""
+    dev = td.e.device
+    count = td.nr * td.nc
     ends = torch.cumsum(count, 0)
     starts = ends - count
     total = int(ends[-1])
-    # candidates are processed in ranges of candidate_chunk, whatever the triangles' sizes
     for a in range(0, total, candidate_chunk):
         z = min(a + candidate_chunk, total)
-        lim = torch.tensor([a, z - 1], device=ends.device)
-        tlo, thi = torch.searchsorted(ends, lim, right=True).tolist()
+        tlo, thi = torch.searchsorted(ends, torch.tensor([a, z - 1], device=dev), right=True).tolist()
         thi += 1
-        part = torch.minimum(ends[tlo:thi], torch.tensor(z, device=ends.device)) - \
-            torch.maximum(starts[tlo:thi], torch.tensor(a, device=ends.device))
-        k = torch.repeat_interleave(torch.arange(tlo, thi, device=ends.device), part, output_size=z - a)
-        off = torch.arange(a, z, device=ends.device) - starts[k]
-        _candidates(k, off, e, adet, tie, tid, r0, c0, nc, base_pix, xs, ys, w, zbuf)
-
-
-def _candidates(k, off, e, adet, tie, tid, r0, c0, nc, base_pix, xs, ys, w, zbuf):
-    """Test candidate pixels ``off`` (row-major in its box) of triangles ``k``; scatter the hits."""
-    ncol = nc[k]
-    dr = off // ncol
-    r = r0[k] + dr
-    c = c0[k] + (off - dr * ncol)
-    ek = e[k]  # (N, 3, 3)
-    px = xs[c]
-    py = ys[r]
-    bk = ek[..., 0] * px[:, None] + ek[..., 1] * py[:, None] + ek[..., 2]  # (N, 3)
-    inside = ((bk > 0) | ((bk == 0) & tie[k])).all(-1)
-    s = bk.sum(-1)
-    inside &= s > 0
-    depth = adet[k] / torch.where(inside, s, torch.ones_like(s))
-    inside &= (depth >= NEAR) & (depth <= FAR)
-    sel = inside.nonzero()[:, 0]
-    if sel.numel() == 0:
-        return
-    ks = k[sel]
-    d32 = depth[sel].to(torch.float32)
-    key = (d32.view(torch.int32).to(torch.int64) << 32) | tid[ks]
-    pix = base_pix[ks] + r[sel] * w + c[sel]
-    zbuf.scatter_reduce_(0, pix, key, reduce="amin")
+        part = torch.minimum(ends[tlo:thi], torch.tensor(z, device=dev)) - \
+            torch.maximum(starts[tlo:thi], torch.tensor(a, device=dev))
+        k = torch.repeat_interleave(torch.arange(tlo, thi, device=dev), part, output_size=z - a)
+        off = torch.arange(a, z, device=dev) - starts[k]
+        ncol = td.nc[k]
+        dr = off // ncol
+        rows = td.r0[k] + dr
+        cols = td.c0[k] + (off - dr * ncol)
+        dt = td.e.dtype
+        px = (cols.to(dt) + 0.5) * (2.0 / w) - 1
+        py = 1 - (rows.to(dt) + 0.5) * (2.0 / h)
+        e = td.e[k]
+        thr = td.thr[k]
+        inside = None
+        s = None
+        for j in range(3):
+            bj = e[:, j, 0] * px + e[:, j, 1] * py + e[:, j, 2]
+            ins = bj > thr[:, j]
+            inside = ins if inside is None else inside & ins
+            s = bj if s is None else s + bj
+        inside &= s > 0
+        depth = td.adet[k] / s
+        inside &= (depth >= NEAR) & (depth <= FAR)
+        key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | td.tid[k]
+        key = torch.where(inside, key, torch.full_like(key, EMPTY))
+        zbuf.scatter_reduce_(0, td.base[k] + rows * w + cols, key, reduce="amin")
 
 
 def resolve(zbuf: torch.Tensor, b: int, h: int, w: int):

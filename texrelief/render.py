@@ -236,34 +236,35 @@ def _per_pixel(v, view):
 
 
 def _assemble(scene: Scene, surf: Surface, out: dict, gb) -> RenderResult:
-    """Scatter the drawn pixels' results into ``(B, C, H, W)`` images (background elsewhere)."""
+    """Scatter the drawn pixels' results into images (background elsewhere).
+
+    Multi-channel images are ``(B, C, H, W)`` in channels-last memory
+    (``torch.channels_last``): one contiguous row per pixel.
+    """
     b, h, w = surf.shape
-    index, view = surf.index, surf.view
-    depth, pos = surf.depth, surf.position
+    index, depth, pos = surf.index, surf.depth, surf.position
     keep = out["keep"]
     vals = {k: out[k] for k in ("rgb", "uv", "normal", "albedo", "ao")}
     if keep is not None:
-        index, view, depth, pos = index[keep], view[keep], depth[keep], pos[keep]
+        index, depth, pos = index[keep], depth[keep], pos[keep]
         vals = {k: v[keep] for k, v in vals.items()}
-    rc = index - view * (h * w)
     dev, dt = depth.device, depth.dtype
+    npix = b * h * w
 
-    def chw(v, fill=None):
+    def image(v, fill=None):
         c = v.shape[1]
         if fill is None:
-            img = torch.zeros(b, c, h * w, dtype=dt, device=dev)
+            img = torch.zeros(npix, c, dtype=dt, device=dev)
         else:
-            img = torch.tensor(fill, dtype=dt, device=dev).view(1, c, 1).repeat(b, 1, h * w)
-        img[view, :, rc] = v
-        return img.view(b, c, h, w)
+            img = torch.tensor(fill, dtype=dt, device=dev).expand(npix, c).clone()
+        img.index_copy_(0, index, v)
+        return img.view(b, h, w, c).permute(0, 3, 1, 2)
 
     def single(v):
-        img = torch.zeros(b * h * w, dtype=dt, device=dev)
-        img[index] = v
-        return img.view(b, h, w)
+        return torch.zeros(npix, dtype=dt, device=dev).index_copy_(0, index, v).view(b, h, w)
 
-    mask = torch.zeros(b * h * w, dtype=torch.bool, device=dev)
+    mask = torch.zeros(npix, dtype=torch.bool, device=dev)
     mask[index] = True
-    return RenderResult(rgb=chw(vals["rgb"], scene.background), mask=mask.view(b, h, w), depth=single(depth),
-                        position=chw(pos), normal=chw(vals["normal"]), uv=chw(vals["uv"]),
-                        albedo=chw(vals["albedo"]), ao=single(vals["ao"][:, 0]), gbuffer=gb)
+    return RenderResult(rgb=image(vals["rgb"], scene.background), mask=mask.view(b, h, w), depth=single(depth),
+                        position=image(pos), normal=image(vals["normal"]), uv=image(vals["uv"]),
+                        albedo=image(vals["albedo"]), ao=single(vals["ao"][:, 0]), gbuffer=gb)

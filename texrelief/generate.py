@@ -1,0 +1,411 @@
+"""``texrelief generate``: a randomised, labelled dataset as WebDataset tar shards, resumable.
+
+``texrelief generate [SPEC.json] --out DIR --count N [--shard-size K]`` renders
+samples ``0 .. N-1`` of a :class:`~texrelief.data.Spec` (the built-in
+:data:`~texrelief.data.DEFAULT_SPEC` without a file) into
+
+- ``DIR/shard-000000.tar``, ... : shard s holds samples ``[s K, (s + 1) K)``,
+  each as ``KEY.png`` (8-bit rgb), ``KEY.npz`` (float buffers, K, extrinsics)
+  and ``KEY.json`` (every parameter), written by ``webdataset.TarWriter``;
+- ``DIR/shard-000000.json``, ... : a sidecar per complete shard (its sample
+  range, byte count, SHA-256 and the run id);
+- ``DIR/manifest.json``: the spec, seed, and the shard list with counts and
+  checksums, written once every shard is complete.
+
+Scaling out: process I of K (``--shard-index I --num-shards K``, or ``RANK`` /
+``WORLD_SIZE`` from torchrun) does the shards s with ``s % K == I``; the layout
+does not depend on K, so any number of processes, in any mix of runs, makes
+the same files. Whichever process finds every shard complete at its end writes
+the manifest (the same bytes whoever writes it).
+
+Nothing is lost: a shard is written to a hidden temporary name, flushed to
+disk, its sidecar written, and then renamed into place, so a ``shard-*.tar``
+that exists is complete. Re-running the same command after a crash, Ctrl-C or
+kill keeps the complete shards (re-checking their SHA-256), renders the others,
+and ends with exactly N samples. Everything is deterministic: the same
+arguments give the same bytes on the same software stack.
+"""
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass
+
+from ._checks import TexreliefError, check_int
+from .data import Spec, default_spec, encode_sample, load_spec, load_material, render_samples, spec_to_dict
+
+FORMAT = "texrelief-webdataset/1"
+MANIFEST = "manifest.json"
+#: samples rendered per render_samples call inside a shard
+RENDER_CHUNK = 8
+#: a temporary file untouched for this long belongs to a dead run (any host) and is removed
+STALE_TMP_S = 600
+
+
+def shard_name(s: int) -> str:
+    return f"shard-{s:06d}.tar"
+
+
+def sidecar_name(s: int) -> str:
+    return f"shard-{s:06d}.json"
+
+
+def run_id(spec: Spec, shard_size: int, compress: bool) -> str:
+    """What a shard's bytes depend on (the spec, its seed, the shard size, the npz compression)."""
+    d = {"format": FORMAT, "spec": spec_to_dict(spec), "shard_size": shard_size, "compress": compress}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Layout:
+    """``count`` samples in shards of ``shard_size``; process ``rank`` of ``world`` owns shards s % world == rank."""
+
+    count: int
+    shard_size: int
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.count // self.shard_size)
+
+    def samples(self, s: int) -> range:
+        return range(s * self.shard_size, min((s + 1) * self.shard_size, self.count))
+
+    def mine(self) -> list:
+        return list(range(self.rank, self.num_shards, self.world))
+
+
+def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_index: int = 0, num_shards: int = 1,
+             device="cpu", batch_size: int | None = None, compress: bool = True, progress: bool = True,
+             log=None) -> dict:
+    """Render this process's shards of a dataset into ``out`` (see the module docstring).
+
+    Args:
+        spec: the :class:`~texrelief.data.Spec` (None: the built-in default).
+        out: the dataset folder (created).
+        count: N, samples in the whole dataset.
+        shard_size: samples per shard.
+        shard_index, num_shards: this process is I of K.
+        device: render device.
+        batch_size: views per render call (see :func:`~texrelief.data.render_samples`).
+        compress: deflate the ``.npz`` members (about 2x smaller, slower).
+        progress: show a tqdm bar (samples/s, time left) on stderr.
+        log: callable for one-line messages (default: print to stderr).
+
+    Returns:
+        ``{"rendered": samples rendered now, "kept": shards kept, "shards": this process's shards,
+        "seconds": render-and-write time, "manifest": its path or None while shards are missing}``.
+    """
+    spec = spec or default_spec()
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    lay = Layout(check_int(count, "--count", lo=1), check_int(shard_size, "--shard-size", lo=1),
+                 check_int(shard_index, "--shard-index", lo=0), check_int(num_shards, "--num-shards", lo=1))
+    if lay.rank >= lay.world:
+        raise TexreliefError(f"--shard-index: expected a value in [0, {lay.world - 1}] for --num-shards "
+                             f"{lay.world}, got {lay.rank}")
+    out = os.path.abspath(os.fspath(out))
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise TexreliefError(f"--out {out}: exists and is not a folder")
+    os.makedirs(out, exist_ok=True)
+    run = run_id(spec, lay.shard_size, compress)
+    _check_folder(out, lay, run)
+    for m in spec.materials:  # load (and check) every material once before anything is written
+        load_material(m, device)
+    mine = lay.mine()
+    _remove_stale_tmp(out, mine)
+    todo, kept = [], 0
+    for s in mine:
+        why = _shard_state(out, lay, s, run)
+        if why is None:
+            kept += 1
+        else:
+            if why != "missing":
+                log(f"texrelief generate: {shard_name(s)}: {why}; rendering it again")
+            todo.append(s)
+    n_todo = sum(len(lay.samples(s)) for s in todo)
+    who = f"process {lay.rank} of {lay.world}: " if lay.world > 1 else ""
+    log(f"texrelief generate: {who}{len(mine)} of {lay.num_shards} shards, {kept} complete, "
+        f"{len(todo)} to render ({n_todo} samples) into {out}")
+    from tqdm import tqdm
+    bar = tqdm(total=n_todo, unit="sample", disable=not progress, dynamic_ncols=True, smoothing=0.1,
+               desc=f"rank {lay.rank}" if lay.world > 1 else "generate")
+    t0 = time.perf_counter()
+    try:
+        for s in todo:
+            _write_shard(out, lay, s, run, spec, device, batch_size, compress, bar.update)
+    finally:
+        bar.close()
+    dt = time.perf_counter() - t0
+    manifest = _write_manifest_if_complete(out, lay, run, spec, compress)
+    if n_todo:
+        log(f"texrelief generate: rendered {n_todo} samples in {dt:.1f} s ({n_todo / max(dt, 1e-9):.2f} samples/s)")
+    if manifest:
+        log(f"texrelief generate: all {lay.num_shards} shards ({lay.count} samples) complete: {manifest}")
+    else:
+        log(f"texrelief generate: this process's shards are complete; {MANIFEST} is written by whichever "
+            "process completes the last shard")
+    return {"rendered": n_todo, "kept": kept, "shards": mine, "seconds": dt, "manifest": manifest}
+
+
+# ----------------------------------------------------------------------------- shard states
+
+def _read_sidecar(path) -> dict | None:
+    try:
+        with open(path, "rb") as f:
+            d = json.loads(f.read().decode("utf-8"))
+        return d if isinstance(d, dict) else None
+    except (OSError, ValueError):
+        return None
+
+
+def _check_folder(out, lay: Layout, run: str) -> None:
+    """Refuse a folder that holds another dataset (another spec, seed, shard size) or more shards."""
+    for p in sorted(glob.glob(os.path.join(out, "shard-*.json"))) + [os.path.join(out, MANIFEST)]:
+        d = _read_sidecar(p)
+        if d is not None and d.get("run") != run:
+            raise TexreliefError(f"--out {out}: holds a dataset made with another spec, seed, --shard-size or "
+                                 f"npz compression ({os.path.basename(p)}); use another --out, or remove the folder")
+    for p in glob.glob(os.path.join(out, "shard-*.tar")):
+        stem = os.path.basename(p)[len("shard-"):-len(".tar")]
+        if stem.isdigit() and int(stem) >= lay.num_shards:
+            raise TexreliefError(f"--out {out}: holds {os.path.basename(p)}, beyond the {lay.num_shards} shards of "
+                                 f"--count {lay.count} (made with a larger --count?); use another --out")
+
+
+def _shard_state(out, lay: Layout, s: int, run: str, verify: bool = True) -> str | None:
+    """None when shard ``s`` is complete (its SHA-256 re-checked when ``verify``), else why not."""
+    tar = os.path.join(out, shard_name(s))
+    if not os.path.exists(tar):
+        return "missing"
+    side = _read_sidecar(os.path.join(out, sidecar_name(s)))
+    r = lay.samples(s)
+    if side is None or side.get("run") != run or side.get("first") != r.start or side.get("count") != len(r):
+        return "no valid sidecar"
+    if os.path.getsize(tar) != side.get("bytes"):
+        return f"size {os.path.getsize(tar)} bytes, expected {side.get('bytes')}"
+    if verify and _sha256(tar) != side.get("sha256"):
+        return "checksum mismatch"
+    return None
+
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _tmp_name(out, final) -> str:
+    return os.path.join(out, f".{os.path.basename(final)}.{socket.gethostname()}.{os.getpid()}.tmp")
+
+
+def _remove_stale_tmp(out, shards) -> None:
+    """Remove temporary files of ``shards`` left by a killed run: of this host and a dead pid, or stale."""
+    host = socket.gethostname()
+    for s in shards:
+        for final in (shard_name(s), sidecar_name(s)):
+            for p in glob.glob(os.path.join(glob.escape(out), f".{final}.*.tmp")):
+                parts = os.path.basename(p)[len(final) + 2:-len(".tmp")].rsplit(".", 1)
+                dead = len(parts) == 2 and parts[0] == host and parts[1].isdigit() and not _alive(int(parts[1]))
+                try:
+                    if dead or time.time() - os.path.getmtime(p) > STALE_TMP_S:
+                        os.remove(p)
+                except FileNotFoundError:
+                    pass
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return pid != os.getpid() or True
+
+
+# ----------------------------------------------------------------------------- writing
+
+class _HashingFile:
+    """A write-only stream that hashes and counts what passes through to ``f``."""
+
+    def __init__(self, f):
+        self.f, self.h, self.n = f, hashlib.sha256(), 0
+
+    def write(self, b):
+        self.h.update(b)
+        self.n += len(b)
+        return self.f.write(b)
+
+    def flush(self):
+        self.f.flush()
+
+
+def _write_atomic(path, data: bytes) -> None:
+    tmp = _tmp_name(os.path.dirname(path), path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _fsync_dir(path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, compress, advance) -> None:
+    """Render shard ``s`` into a temporary file; sidecar, then rename: the tar appears only when complete."""
+    import webdataset as wds
+    final = os.path.join(out, shard_name(s))
+    tmp = _tmp_name(out, final)
+    r = lay.samples(s)
+    try:
+        with open(tmp, "wb") as raw:
+            hf = _HashingFile(raw)
+            # fixed mtime, user and mode: the same samples give the same tar bytes
+            with wds.TarWriter(hf, encoder=False, mtime=0, user="texrelief", group="texrelief") as tw:
+                for c0 in range(r.start, r.stop, RENDER_CHUNK):
+                    idx = range(c0, min(c0 + RENDER_CHUNK, r.stop))
+                    for smp in render_samples(spec, idx, device, batch_size):
+                        tw.write(encode_sample(smp, compress))
+                    advance(len(idx))
+            raw.flush()
+            os.fsync(raw.fileno())
+        side = {"format": FORMAT, "run": run, "shard": s, "file": shard_name(s), "first": r.start,
+                "count": len(r), "bytes": hf.n, "sha256": hf.h.hexdigest()}
+        _write_atomic(os.path.join(out, sidecar_name(s)), _json_bytes(side))
+        os.replace(tmp, final)
+        _fsync_dir(out)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _json_bytes(d) -> bytes:
+    return (json.dumps(d, indent=1, sort_keys=True) + "\n").encode()
+
+
+def _write_manifest_if_complete(out, lay: Layout, run, spec, compress) -> str | None:
+    shards = []
+    for s in range(lay.num_shards):
+        if _shard_state(out, lay, s, run, verify=False) is not None:
+            return None
+        side = _read_sidecar(os.path.join(out, sidecar_name(s)))
+        shards.append({k: side[k] for k in ("file", "first", "count", "bytes", "sha256")})
+    from . import __version__
+    man = {"format": FORMAT, "texrelief": __version__, "run": run, "seed": spec.seed, "count": lay.count,
+           "shard_size": lay.shard_size, "num_shards": lay.num_shards, "npz_compressed": compress,
+           "members": {"png": "rgb, 8-bit", "npz": "float32 channels-last " + ", ".join(_npz_names()),
+                       "json": "parameters (texrelief.data.render_samples 'params')"},
+           "spec": spec_to_dict(spec), "shards": shards}
+    path = os.path.join(out, MANIFEST)
+    _write_atomic(path, _json_bytes(man))
+    _fsync_dir(out)
+    return path
+
+
+def _npz_names():
+    from .data import NPZ_ARRAYS
+    return NPZ_ARRAYS
+
+
+# ----------------------------------------------------------------------------- command line
+
+def add_cli(sub) -> None:
+    p = sub.add_parser(
+        "generate", help="render a randomised, labelled dataset into WebDataset tar shards (resumable)",
+        description="Render samples 0..N-1 drawn from SPEC (JSON; omitted: the built-in default, both presets, "
+                    "orbit views, random lights) into DIR/shard-000000.tar, ... (per sample KEY.png rgb, KEY.npz "
+                    "float buffers + K + extrinsics, KEY.json parameters) and DIR/manifest.json. Re-running the "
+                    "same command resumes: complete shards are kept (checksums verified), the others redone. "
+                    "Process I of K (--shard-index/--num-shards, or RANK/WORLD_SIZE under torchrun) does the "
+                    "shards s with s %% K == I.")
+    p.add_argument("spec", nargs="?", help="randomisation spec (JSON); omitted: the built-in default")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset folder (created; resumed if it exists)")
+    p.add_argument("--count", required=True, type=int, metavar="N", help="samples in the whole dataset")
+    p.add_argument("--shard-size", type=int, default=100, metavar="K", help="samples per tar shard (default 100)")
+    p.add_argument("--seed", type=int, default=None, help="replaces the spec's seed")
+    p.add_argument("--shard-index", type=int, default=None, metavar="I",
+                   help="this process's index (default: $RANK, else 0)")
+    p.add_argument("--num-shards", type=int, default=None, metavar="K",
+                   help="number of processes sharing the work (default: $WORLD_SIZE, else 1)")
+    p.add_argument("--device", default="cpu",
+                   help="torch device (default cpu; 'cuda' under torchrun means cuda:$LOCAL_RANK)")
+    p.add_argument("--batch", type=int, default=None, metavar="N",
+                   help="views rendered at once when samples share a scene (default: 1 on the CPU)")
+    p.add_argument("--uncompressed", action="store_true", help="store the .npz members without deflate (faster, "
+                                                               "about 2x larger)")
+    p.add_argument("--threads", type=int, default=None, metavar="N", help="CPU threads for torch")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_generate)
+
+
+def _env_int(name):
+    v = os.environ.get(name)
+    if v is None or v == "":
+        return None
+    try:
+        return int(v)
+    except ValueError:
+        raise TexreliefError(f"${name}: expected an integer, got {v!r}") from None
+
+
+def _generate(args) -> int:
+    import torch
+
+    from .cli import _device
+    from .data import spec_from_dict
+    if args.threads is not None:
+        if args.threads < 1:
+            raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    if args.batch is not None and args.batch < 1:
+        raise TexreliefError(f"--batch: expected a positive number of views, got {args.batch}")
+    rank = args.shard_index if args.shard_index is not None else _env_int("RANK") or 0
+    world = args.num_shards if args.num_shards is not None else _env_int("WORLD_SIZE") or 1
+    device = args.device
+    if device == "cuda" and _env_int("LOCAL_RANK") is not None:
+        device = f"cuda:{_env_int('LOCAL_RANK')}"
+    device = _device(device)
+    spec = load_spec(args.spec) if args.spec else default_spec()
+    if args.seed is not None:
+        spec = spec_from_dict({**spec_to_dict(spec), "seed": args.seed})
+    old = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, _interrupt)  # Slurm / torchrun stop with SIGTERM: clean up like Ctrl-C
+    try:
+        generate(spec, args.out, args.count, args.shard_size, rank, world, device, args.batch,
+                 compress=not args.uncompressed, progress=not args.quiet)
+    except OSError as e:
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"texrelief generate: error: {e.strerror or e}{where}; the complete shards in {args.out} are kept, "
+              "re-run the same command to resume", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    return 0
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt

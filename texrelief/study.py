@@ -1,0 +1,349 @@
+"""The parallax error study: every parallax mode against the true displaced geometry.
+
+The report (section 6) expected the division by ``v_z`` of its eq. 7 to reduce
+the "leaking" of simple parallax mapping at grazing angles, found it made the
+images worse, and could not tell whether its algorithm or the theory was at
+fault. :func:`parallax_study` answers with measurements.
+
+For each preset and view elevation it renders
+
+* the **truth**: the same relief as real geometry, the height map displacing a
+  fine grid (``grid`` quads per side, default 1000), and
+* each parallax **mode** on the flat surface (no discard, so no pixel is
+  dropped because its uv' is wrong),
+
+with the same maps, the same shading normal (``normal = "map"``: the normal is
+the same function of uv in both), the AO map, and a directional light (so the
+lighting of a point depends on its uv and its view vector only, not on where the
+point is). For the truth the uv buffer at a pixel is the uv where the view ray
+meets the relief; for a parallax mode it is the mode's uv'. Per pixel,
+
+* **uv error** (texels) = ``|uv' - uv_true| * texture_size``, and
+* **image error**: the PSNR of the parallax image against the truth
+  (:func:`kornia.metrics.psnr`, one MSE pooled over the compared pixels),
+
+both over the pixels both renders cover, restricted to those whose view ray
+enters the relief slab (height ``height_scale * max h``) through its top inside
+the square: the truth is a single tile with open sides, while parallax mapping
+treats the relief as if it went on beyond the border, so a ray that would enter
+the relief through a side (where the truth has no wall) is not compared.
+
+The cameras are far (distance 8) with a narrow field of view, so every pixel of
+a view sees the surface at nearly the nominal elevation (within about 1 degree);
+the image height shrinks with the elevation so that the square fills the frame.
+
+Example:
+    >>> r = parallax_study(elevations=[30], size=32, grid=100, presets=["bricks"], texture_size=64)
+    >>> sorted(r.uv_mean["bricks"])
+    ['occlusion', 'offset', 'offset_limited', 'relief', 'steep']
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+from ._checks import TexreliefError
+from .cameras import Cameras
+from .materials import Material
+from .render import RenderResult, render
+from .scene import Light, Parallax, Scene
+
+MODES = ("offset", "offset_limited", "steep", "occlusion", "relief")
+DEFAULT_ELEVATIONS = (5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 75.0, 90.0)
+DEFAULT_PRESETS = ("bricks", "stones")
+#: relief height of the study (world units; the square is 2 wide). At the SCENE.md default 0.2 a
+#: ray at 5 degrees enters the relief 2.2 units before it reaches the base, more than the square.
+STUDY_HEIGHT_SCALE = 0.1
+#: the light of the study: directional, so shading depends on uv and the view vector only
+STUDY_LIGHT = Light(type="directional", direction=(-0.3, -1.0, -0.4))
+CAMERA_DISTANCE = 8.0
+#: half the width of the ground strip framed horizontally (world units)
+HALF_WIDTH = 1.1
+MODE_STYLE = {"offset": ("tab:red", "-"), "offset_limited": ("tab:orange", "--"), "steep": ("tab:green", "-"),
+              "occlusion": ("tab:blue", "-"), "relief": ("tab:purple", ":")}
+
+
+def study_cameras(elevation: float, size: int = 256, height_scale: float = STUDY_HEIGHT_SCALE,
+                  azimuth: float = 0.0, distance: float = CAMERA_DISTANCE, device=None,
+                  dtype=torch.float32) -> Cameras:
+    """The study's view at ``elevation`` degrees: ``size`` pixels wide, as tall as the square needs.
+
+    The camera is ``distance`` from the origin and frames a strip ``2 * HALF_WIDTH`` wide; the image
+    height follows the square's foreshortened depth (plus the relief), at least 8 rows.
+    """
+    e = math.radians(float(elevation))
+    fov_x = 2 * math.atan(HALF_WIDTH / distance)
+    extent = 2 * math.sin(e) + 2 * height_scale * math.cos(e) + 0.1
+    h = max(8, int(round(size * min(1.0, extent / (2 * HALF_WIDTH)))))
+    fov_y = 2 * math.degrees(math.atan(math.tan(fov_x / 2) * h / size))
+    return Cameras.spherical(azimuth, float(elevation), distance, fov_y=fov_y, width=int(size), height=h,
+                             device=device, dtype=dtype)
+
+
+def truth_scene(material: Material, grid: int = 1000, height_scale: float = STUDY_HEIGHT_SCALE,
+                light: Light = STUDY_LIGHT) -> Scene:
+    """The ground truth: the relief as displaced geometry, normal and AO maps, ``light``."""
+    return Scene(material=material, grid=grid, height_scale=height_scale, displace=True, normal="map", ao=True,
+                 lights=(light,))
+
+
+def parallax_scene(material: Material, mode: str, height_scale: float = STUDY_HEIGHT_SCALE, layers: int = 32,
+                   light: Light = STUDY_LIGHT, discard: bool = False) -> Scene:
+    """The flat surface with parallax ``mode`` (no discard by default), same maps and light as the truth."""
+    return Scene(material=material, grid=1, height_scale=height_scale, displace=False, normal="map", ao=True,
+                 parallax=Parallax(mode=mode, layers=layers, discard=discard), lights=(light,))
+
+
+def entry_inside(result: RenderResult, cameras: Cameras, top: float) -> torch.Tensor:
+    """``(B, H, W)`` bool: the pixel's ray meets the plane y = ``top`` inside the square.
+
+    ``result`` is a render of the flat surface (its ``position`` is the base point ``p``
+    on y = 0). Where this holds, the ray enters the relief slab from above, over
+    the surface, so the displaced grid's first hit is the one parallax mapping models.
+    """
+    p = result.position.permute(0, 2, 3, 1)
+    eye = cameras.eye.to(p.dtype)[:, None, None, :]
+    t = top / eye[..., 1:2]
+    q = p + (eye - p) * t
+    return result.mask & (q[..., 0].abs() <= 1) & (q[..., 2].abs() <= 1)
+
+
+def uv_error_texels(a: RenderResult, b: RenderResult, mask: torch.Tensor, texture_size: int) -> torch.Tensor:
+    """``|uv_a - uv_b| * texture_size`` at the pixels of ``mask`` -> ``(N,)``."""
+    d = (a.uv - b.uv).permute(0, 2, 3, 1)[mask]
+    return d.norm(dim=-1) * float(texture_size)
+
+
+def masked_psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> float:
+    """PSNR (dB, kornia) of image ``a`` against ``b`` (each ``(B, 3, H, W)``) over the pixels of
+    ``mask`` ``(B, H, W)``: one MSE pooled over those pixels and channels (nan if none)."""
+    import kornia
+    x = a.permute(0, 2, 3, 1)[mask]
+    y = b.permute(0, 2, 3, 1)[mask]
+    if x.numel() == 0:
+        return float("nan")
+    return float(kornia.metrics.psnr(x.double(), y.double(), 1.0))
+
+
+def ideal_parallax_rgb(scene: Scene, cameras: Cameras, flat: RenderResult, uv_true: torch.Tensor) -> torch.Tensor:
+    """What a perfect parallax mode would draw: the flat render's base points shaded with the true uv.
+
+    Returns ``(B, 3, H, W)``. Its PSNR against the truth is the floor of the image
+    error: the part that is not uv error (the view vector at the base point is not
+    the one at the true point of the relief; the truth's grid is piecewise linear).
+    """
+    from .sampling import prepare, sample
+    from .shading import decode_normal, phong, shading_normal
+    mat = scene.material.to(device=flat.rgb.device, dtype=flat.rgb.dtype)
+    uv = uv_true.permute(0, 2, 3, 1)
+    albedo = sample(prepare(mat.albedo), uv)
+    tn = decode_normal(sample(prepare(mat.normal), uv), mat.flip_green)
+    ao = sample(prepare(mat.ao), uv)
+    pos = flat.position.permute(0, 2, 3, 1)
+    n = shading_normal("map", None, tn)
+    ph = scene.phong
+    rgb = phong(pos, n, albedo, cameras.eye.to(pos.dtype), [lt.as_shading() for lt in scene.lights],
+                ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model)
+    return rgb.permute(0, 3, 1, 2)
+
+
+@dataclass
+class StudyResult:
+    """The numbers of :func:`parallax_study`.
+
+    ``uv_mean[preset][mode]``, ``uv_median``, ``uv_p90`` (texels) and ``psnr``
+    (dB) are lists over ``elevations``; ``pixels[preset]`` is the number of
+    compared pixels at each elevation (the same for every mode);
+    ``psnr_ideal[preset]`` the PSNR a perfect parallax would reach (see
+    :func:`ideal_parallax_rgb`). ``nan`` where no pixel is compared.
+    """
+
+    elevations: list
+    presets: list
+    modes: list
+    size: int
+    grid: int
+    texture_size: int
+    height_scale: float
+    layers: int
+    dtype: str
+    uv_mean: dict = field(default_factory=dict)
+    uv_median: dict = field(default_factory=dict)
+    uv_p90: dict = field(default_factory=dict)
+    psnr: dict = field(default_factory=dict)
+    psnr_ideal: dict = field(default_factory=dict)
+    pixels: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def value(self, metric: str, preset: str, mode: str, elevation: float) -> float:
+        """One number, e.g. ``value("uv_mean", "bricks", "relief", 10)``."""
+        i = [float(e) for e in self.elevations].index(float(elevation))
+        return getattr(self, metric)[preset][mode][i]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def save_json(self, path) -> None:
+        with open(path, "w") as f:
+            json.dump(_finite(self.to_dict()), f, indent=1)
+
+    def table_markdown(self, preset: str) -> str:
+        """A markdown table: one row per elevation, mean / p90 uv error and PSNR per mode."""
+        head = "| elevation | " + " | ".join(f"{m} uv mean / p90 (texels), PSNR (dB)" for m in self.modes) + \
+               " | ideal PSNR | pixels |"
+        sep = "|---:|" + "---:|" * (len(self.modes) + 2)
+        rows = [head, sep]
+        for i, e in enumerate(self.elevations):
+            cells = [f"{self.uv_mean[preset][m][i]:.2f} / {self.uv_p90[preset][m][i]:.1f}, "
+                     f"{self.psnr[preset][m][i]:.1f}" for m in self.modes]
+            rows.append(f"| {e:g} | " + " | ".join(cells) + f" | {self.psnr_ideal[preset][i]:.1f} | "
+                        f"{self.pixels[preset][i]} |")
+        return "\n".join(rows)
+
+    def plot(self, path, dpi: int = 110) -> None:
+        """Write the error-against-elevation plot: per preset, mean and 90th-percentile uv error
+        (texels, log scale) and PSNR, one line per mode (PSNR also of a perfect parallax, dashed gray)."""
+        import matplotlib
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        n = len(self.presets)
+        fig, axes = plt.subplots(n, 3, figsize=(13.5, 3.6 * n), squeeze=False)
+        el = self.elevations
+        for r, p in enumerate(self.presets):
+            for c, (metric, title) in enumerate((("uv_mean", "mean uv error (texels)"),
+                                                 ("uv_p90", "90th percentile uv error (texels)"),
+                                                 ("psnr", "PSNR against the truth (dB)"))):
+                ax = axes[r][c]
+                for m in self.modes:
+                    color, ls = MODE_STYLE.get(m, (None, "-"))
+                    ys = getattr(self, metric)[p][m]
+                    if metric != "psnr":
+                        ys = [max(y, 1e-3) if y == y else y for y in ys]
+                    ax.plot(el, ys, ls, color=color, marker="o", ms=3.5, lw=1.6, label=m)
+                if metric == "psnr":
+                    ax.plot(el, self.psnr_ideal[p], ":", color="0.45", lw=1.2, label="perfect uv (floor)")
+                else:
+                    ax.set_yscale("log")
+                    ax.axhline(1.0, color="0.6", lw=0.8, ls=":")
+                ax.set_title(f"{p}: {title}", fontsize=10)
+                ax.set_xlabel("view elevation (degrees)")
+                ax.grid(True, which="major", alpha=0.3)
+                ax.set_xlim(0, 92)
+                if c == 0 and r == 0:
+                    ax.legend(fontsize=8, loc="upper right")
+                if c == 2 and r == 0:
+                    ax.legend(fontsize=8, loc="lower right")
+        fig.suptitle(f"Parallax modes against the displaced geometry (grid {self.grid}, texture "
+                     f"{self.texture_size}, height scale {self.height_scale}, {self.layers} layers)", fontsize=11)
+        fig.tight_layout()
+        fig.savefig(path, dpi=dpi)
+        plt.close(fig)
+
+
+def _finite(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
+def parallax_study(elevations=DEFAULT_ELEVATIONS, presets=DEFAULT_PRESETS, modes=MODES, size: int = 256,
+                   grid: int = 1000, texture_size: int = 512, height_scale: float = STUDY_HEIGHT_SCALE,
+                   layers: int = 32, dtype=torch.float64, device=None, progress: bool = False) -> StudyResult:
+    """Measure every parallax mode against the displaced geometry (see the module docstring).
+
+    Args:
+        elevations: view elevations in degrees (0 < e <= 90).
+        presets: built-in materials to study.
+        modes: parallax modes to compare.
+        size: image width in pixels (the height follows the elevation).
+        grid: quads per side of the displaced truth (the issue's "fine grid", 1000).
+        texture_size: side of the preset maps; uv errors are given in its texels.
+        height_scale: world height of h = 1, for the truth and the parallax alike.
+        layers: ray samples of steep / occlusion / relief.
+        dtype: compute precision (float64 by default: a float32 z-buffer of a fine grid seen
+            from far away leaves a few pixel-sized holes, which would count as truth errors).
+        device: torch device (default CPU).
+        progress: show a tqdm bar.
+
+    Returns:
+        A :class:`StudyResult`.
+
+    Example (small, a few seconds):
+        >>> r = parallax_study(elevations=[10, 90], size=64, grid=300, presets=["bricks"])  # doctest: +SKIP
+        >>> r.value("uv_mean", "bricks", "relief", 10) < r.value("uv_mean", "bricks", "offset", 10)  # doctest: +SKIP
+        True
+    """
+    from .presets import PRESETS
+    from .parallax import MODES as ALL_MODES
+    elevations = [float(e) for e in elevations]
+    if not elevations:
+        raise TexreliefError("parallax_study(): no elevations")
+    for e in elevations:
+        if not (0 < e <= 90):
+            raise TexreliefError(f"parallax_study(): elevation {e} is not in (0, 90] degrees")
+    presets = list(presets)
+    for p in presets:
+        if p not in PRESETS:
+            raise TexreliefError(f"parallax_study(): unknown preset {p!r} (expected one of {', '.join(PRESETS)})")
+    modes = list(modes)
+    for m in modes:
+        if m not in ALL_MODES or m == "none":
+            raise TexreliefError(f"parallax_study(): unknown parallax mode {m!r} "
+                                 f"(expected some of {', '.join(MODES)})")
+    res = StudyResult(elevations=elevations, presets=presets, modes=modes, size=int(size), grid=int(grid),
+                      texture_size=int(texture_size), height_scale=float(height_scale), layers=int(layers),
+                      dtype=str(dtype).replace("torch.", ""))
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=len(presets) * len(elevations), desc="parallax study", unit="view", leave=False)
+    try:
+        for p in presets:
+            mat = Material.preset(p, size=texture_size, device=device, dtype=dtype)
+            top = height_scale * float(mat.height.max())
+            for k in ("uv_mean", "uv_median", "uv_p90", "psnr"):
+                getattr(res, k)[p] = {m: [] for m in modes}
+            res.psnr_ideal[p], res.pixels[p] = [], []
+            tscene = truth_scene(mat, grid, height_scale)
+            for e in elevations:
+                if bar is not None:
+                    bar.set_postfix_str(f"{p} {e:g} deg")
+                cams = study_cameras(e, size, height_scale, device=device, dtype=dtype)
+                truth = render(tscene, cams)
+                both = None
+                for m in modes:
+                    par = render(parallax_scene(mat, m, height_scale, layers), cams)
+                    if both is None:
+                        both = truth.mask & entry_inside(par, cams, top)
+                        res.pixels[p].append(int(both.sum()))
+                        ideal = ideal_parallax_rgb(tscene, cams, par, truth.uv)
+                        res.psnr_ideal[p].append(masked_psnr(ideal, truth.rgb, both))
+                    mask = both & par.mask
+                    err = uv_error_texels(par, truth, mask, texture_size)
+                    if err.numel():
+                        q = torch.quantile(err.double(), torch.tensor([0.5, 0.9], dtype=torch.float64,
+                                                                      device=err.device))
+                        res.uv_mean[p][m].append(float(err.mean()))
+                        res.uv_median[p][m].append(float(q[0]))
+                        res.uv_p90[p][m].append(float(q[1]))
+                    else:
+                        for k in ("uv_mean", "uv_median", "uv_p90"):
+                            getattr(res, k)[p][m].append(float("nan"))
+                    res.psnr[p][m].append(masked_psnr(par.rgb, truth.rgb, mask))
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    res.seconds = time.perf_counter() - t0
+    return res
