@@ -14,7 +14,9 @@ from dataclasses import dataclass
 
 import torch
 
+from ._compile import maybe_compiled
 from .grid import Heightfield
+from .shading import normalize3
 from .raster import EMPTY
 
 
@@ -86,16 +88,6 @@ class GBuffer:
                        normal=img(s.normal, 3), tri_id=img(s.tri_id, fill=-1), bary=img(s.bary, 3))
 
 
-def pixel_rays(cams, view: torch.Tensor, r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """Ray directions ``(N, 3)`` through pixel centres, scaled to unit length along the view axis."""
-    s, u, b = cams.basis()
-    ty = torch.tan(torch.deg2rad(cams.fov_y) / 2)
-    tx = ty * (cams.width / cams.height)
-    xn = (c.to(s.dtype) + 0.5) * (2.0 / cams.width) - 1
-    yn = 1 - (r.to(s.dtype) + 0.5) * (2.0 / cams.height)
-    return -b[view] + (xn * tx[view])[:, None] * s[view] + (yn * ty[view])[:, None] * u[view]
-
-
 def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: torch.Tensor) -> Surface:
     """The drawn pixels of the grid and their attributes.
 
@@ -106,25 +98,40 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
         zbuf: ``(B * H * W,)`` from :func:`texrelief.render.rasterize_grid`.
     """
     b, h, w = len(cams), cams.height, cams.width
-    n = hf.n
     dt = hf.y.dtype
     index = (zbuf != EMPTY).nonzero()[:, 0]
     key = zbuf[index]
-    tid = key & 0xFFFFFFFF
     view = index // (h * w)
+    counts = torch.bincount(view, minlength=b).tolist()
+    cams = cams.to(dtype=dt)
+    right, up, back = cams.basis()
+    ty = torch.tan(torch.deg2rad(cams.fov_y) / 2)
+    vn = None if vnormals is None else vnormals.reshape(-1, 3)
+    tid, t, pos, uv, bary, nrm = _surface(index, key, view, cams.eye, right, up, back, ty, hf.y.reshape(-1), vn,
+                                          hf.n, hf.y.shape[0] > 1, h, w)
+    return Surface(index=index, view=view, counts=counts, tri_id=tid, depth=t, position=pos, uv=uv, normal=nrm,
+                   bary=bary, shape=(b, h, w))
+
+
+@maybe_compiled
+def _surface(index, key, view, eye, right, up, back, ty, yf, vn, n: int, per_view: bool, h: int, w: int):
+    """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring)."""
+    dt = yf.dtype
+    tid = key & 0xFFFFFFFF
     rc = index - view * (h * w)
     r = rc // w
     c = rc - r * w
-    counts = torch.bincount(view, minlength=b).tolist()
-    eye = cams.eye.to(dt)[view]
-    ray = pixel_rays(cams.to(dtype=dt), view, r, c)
+    xn = (c.to(dt) + 0.5) * (2.0 / w) - 1
+    yn = 1 - (r.to(dt) + 0.5) * (2.0 / h)
+    # pixel ray, of unit length along the view axis
+    ray = -back[view] + (xn * (ty * (w / h))[view])[:, None] * right[view] + (yn * ty[view])[:, None] * up[view]
+    e = eye[view]
     q = tid // 2
     half1 = (tid - 2 * q) == 1
     i = q // n
     j = q - i * n
-    m = view if hf.y.shape[0] > 1 else torch.zeros_like(view)
+    m = view if per_view else torch.zeros_like(view)
     base = (m * (n + 1) + i) * (n + 1) + j
-    yf = hf.y.reshape(-1)
     y00, y01, y10, y11 = yf[base], yf[base + 1], yf[base + n + 1], yf[base + n + 2]
     d = 2.0 / n
     x0 = j.to(dt) * d - 1
@@ -132,31 +139,27 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     # upward plane normal of triangle (v00, v01, v10) or (v01, v11, v10), and one of its corners
     nx = torch.where(half1, y10 - y11, y00 - y01) * d
     nz = torch.where(half1, y01 - y11, y00 - y10) * d
-    ny = torch.full_like(nx, d * d)
     px = torch.where(half1, x0 + d, x0)
     py = torch.where(half1, y01, y00)
-    num = (px - eye[:, 0]) * nx + (py - eye[:, 1]) * ny + (z0 - eye[:, 2]) * nz
-    den = ray[:, 0] * nx + ray[:, 1] * ny + ray[:, 2] * nz
+    num = (px - e[:, 0]) * nx + (py - e[:, 1]) * (d * d) + (z0 - e[:, 2]) * nz
+    den = ray[:, 0] * nx + ray[:, 1] * (d * d) + ray[:, 2] * nz
     ok = den.abs() > 1e-30
     t = num / torch.where(ok, den, torch.ones_like(den))
     zdepth = (key >> 32).to(torch.int32).view(torch.float32).to(dt)  # the rasterizer's depth (edge-on fallback)
     t = torch.where(ok, t, zdepth)
-    pos = eye + t[:, None] * ray
+    pos = e + t[:, None] * ray
     uv = torch.stack([(pos[:, 0] + 1) * 0.5, (1 - pos[:, 2]) * 0.5], -1)
     fx = (pos[:, 0] - x0) / d
     fz = (pos[:, 2] - z0) / d
     # barycentrics in the triangle's corner order: (v00, v01, v10) or (v01, v11, v10)
     bary = torch.where(half1[:, None], torch.stack([1 - fz, fx + fz - 1, 1 - fx], -1),
                        torch.stack([1 - fx - fz, fx, fz], -1))
-    if vnormals is None:
+    if vn is None:
         nrm = torch.zeros_like(pos)
         nrm[:, 1] = 1
     else:
-        vf = vnormals.reshape(-1, 3)
         c0 = torch.where(half1, base + 1, base)
         c1 = torch.where(half1, base + n + 2, base + 1)
         c2 = base + n + 1
-        nrm = torch.nn.functional.normalize(bary[:, 0:1] * vf[c0] + bary[:, 1:2] * vf[c1] + bary[:, 2:3] * vf[c2],
-                                            dim=-1)
-    return Surface(index=index, view=view, counts=counts, tri_id=tid, depth=t, position=pos, uv=uv, normal=nrm,
-                   bary=bary, shape=(b, h, w))
+        nrm = normalize3(bary[:, 0:1] * vn[c0] + bary[:, 1:2] * vn[c1] + bary[:, 2:3] * vn[c2])
+    return tid, t, pos, uv, bary, nrm

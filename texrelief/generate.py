@@ -35,10 +35,12 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
 
 from ._checks import TexreliefError, check_int
-from .data import Spec, default_spec, encode_sample, load_spec, load_material, render_samples, spec_to_dict
+from .data import NPZ_ARRAYS, Spec, default_spec, encode_sample, load_material, load_spec, render_samples, spec_to_dict
 
 FORMAT = "texrelief-webdataset/1"
 MANIFEST = "manifest.json"
@@ -118,6 +120,9 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
     _check_folder(out, lay, run)
     for m in spec.materials:  # load (and check) every material once before anything is written
         load_material(m, device)
+    man = _read_sidecar(os.path.join(out, MANIFEST))
+    if man is not None and man.get("count") != lay.count:  # the dataset grows: its manifest is out of date
+        os.remove(os.path.join(out, MANIFEST))
     mine = lay.mine()
     _remove_stale_tmp(out, mine)
     todo, kept = [], 0
@@ -228,8 +233,8 @@ def _alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
-    return pid != os.getpid() or True
+        pass
+    return True
 
 
 # ----------------------------------------------------------------------------- writing
@@ -286,11 +291,18 @@ def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, c
             hf = _HashingFile(raw)
             # fixed mtime, user and mode: the same samples give the same tar bytes
             with wds.TarWriter(hf, encoder=False, mtime=0, user="texrelief", group="texrelief") as tw:
-                for c0 in range(r.start, r.stop, RENDER_CHUNK):
-                    idx = range(c0, min(c0 + RENDER_CHUNK, r.stop))
-                    for smp in render_samples(spec, idx, device, batch_size):
-                        tw.write(encode_sample(smp, compress))
-                    advance(len(idx))
+                # PNG and deflate (which free the GIL) of one chunk overlap the rendering of the next
+                pool, pending = ThreadPoolExecutor(1), deque()
+                try:
+                    for c0 in range(r.start, r.stop, RENDER_CHUNK):
+                        for smp in render_samples(spec, range(c0, min(c0 + RENDER_CHUNK, r.stop)), device,
+                                                  batch_size):
+                            pending.append(pool.submit(encode_sample, smp, compress))
+                        while len(pending) > (RENDER_CHUNK if c0 + RENDER_CHUNK < r.stop else 0):
+                            tw.write(pending.popleft().result())
+                            advance(1)
+                finally:
+                    pool.shutdown(wait=True, cancel_futures=True)
             raw.flush()
             os.fsync(raw.fileno())
         side = {"format": FORMAT, "run": run, "shard": s, "file": shard_name(s), "first": r.start,
@@ -317,18 +329,13 @@ def _write_manifest_if_complete(out, lay: Layout, run, spec, compress) -> str | 
     from . import __version__
     man = {"format": FORMAT, "texrelief": __version__, "run": run, "seed": spec.seed, "count": lay.count,
            "shard_size": lay.shard_size, "num_shards": lay.num_shards, "npz_compressed": compress,
-           "members": {"png": "rgb, 8-bit", "npz": "float32 channels-last " + ", ".join(_npz_names()),
+           "members": {"png": "rgb, 8-bit", "npz": "float32 channels-last (mask bool) " + ", ".join(NPZ_ARRAYS),
                        "json": "parameters (texrelief.data.render_samples 'params')"},
            "spec": spec_to_dict(spec), "shards": shards}
     path = os.path.join(out, MANIFEST)
     _write_atomic(path, _json_bytes(man))
     _fsync_dir(out)
     return path
-
-
-def _npz_names():
-    from .data import NPZ_ARRAYS
-    return NPZ_ARRAYS
 
 
 # ----------------------------------------------------------------------------- command line
@@ -376,7 +383,6 @@ def _generate(args) -> int:
     import torch
 
     from .cli import _device
-    from .data import spec_from_dict
     if args.threads is not None:
         if args.threads < 1:
             raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
@@ -391,7 +397,7 @@ def _generate(args) -> int:
     device = _device(device)
     spec = load_spec(args.spec) if args.spec else default_spec()
     if args.seed is not None:
-        spec = spec_from_dict({**spec_to_dict(spec), "seed": args.seed})
+        spec = replace(spec, seed=check_int(args.seed, "--seed", lo=0, hi=(1 << 63) - 1))
     old = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _interrupt)  # Slurm / torchrun stop with SIGTERM: clean up like Ctrl-C
     try:

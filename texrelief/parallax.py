@@ -10,9 +10,11 @@ base shifted by ``H * v_t.xy / v_t.z`` world units, ``/ 2`` in uv.
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
-from typing import Callable
+from .shading import normalize3
 
 HeightFetch = Callable[[torch.Tensor], torch.Tensor]
 
@@ -31,7 +33,7 @@ def tangent_view(eye: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
     Args:
         eye: camera positions broadcastable to ``position (..., 3)`` world points.
     """
-    v = torch.nn.functional.normalize(eye - position, dim=-1, eps=1e-20)
+    v = normalize3(eye - position)
     return torch.stack([v[..., 0], -v[..., 2], v[..., 1]], -1)
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ._compile import maybe_compiled
 from .cameras import FAR, NEAR
 
 EMPTY = torch.iinfo(torch.int64).max
@@ -78,57 +79,84 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
-def _screen_bbox(tri: torch.Tensor, h: int, w: int):
-    """Pixel rows/cols ``[r0, r1] x [c0, c1]`` that may hold centres of the near-clipped triangle.
-
-    (Empty when ``r1 < r0`` or ``c1 < c0``.) Triangles wholly in front of the near
-    plane take the box of their projected corners; the few that cross it take the
-    box of the corners in front and of the points where their edges cross it.
-    """
+def _near_clipped_box(tri: torch.Tensor):
+    """NDC box ``(xmin, xmax, ymin, ymax)`` of triangles that cross the near plane: the corners in
+    front and the points where the edges cross the plane."""
     xs, ys, ws = tri.unbind(-1)  # (T, 3) each
     front = ws >= NEAR
-    all_front = front.all(-1)
+    big = torch.finfo(tri.dtype).max
     ws_safe = torch.where(front, ws, torch.ones_like(ws))
-    qx, qy = xs / ws_safe, ys / ws_safe
-    xmin, xmax = qx.amin(-1), qx.amax(-1)
-    ymin, ymax = qy.amin(-1), qy.amax(-1)
-    crossing = (~all_front).nonzero()[:, 0]
-    if crossing.numel():
-        big = torch.finfo(tri.dtype).max
-        cx, cy, cw, cf = xs[crossing], ys[crossing], ws[crossing], front[crossing]
-        px, py = qx[crossing], qy[crossing]
-        lo_x = [torch.where(cf, px, torch.full_like(px, big))]
-        hi_x = [torch.where(cf, px, torch.full_like(px, -big))]
-        lo_y = [torch.where(cf, py, torch.full_like(py, big))]
-        hi_y = [torch.where(cf, py, torch.full_like(py, -big))]
-        for i, j in ((0, 1), (1, 2), (2, 0)):
-            wa, wb = cw[:, i], cw[:, j]
-            cross = (wa - NEAR) * (wb - NEAR) < 0
-            t = torch.where(cross, (NEAR - wa) / torch.where(cross, wb - wa, torch.ones_like(wa)),
-                            torch.zeros_like(wa))
-            ix = (cx[:, i] + t * (cx[:, j] - cx[:, i])) / NEAR
-            iy = (cy[:, i] + t * (cy[:, j] - cy[:, i])) / NEAR
-            lo_x.append(torch.where(cross, ix, torch.full_like(ix, big))[:, None])
-            hi_x.append(torch.where(cross, ix, torch.full_like(ix, -big))[:, None])
-            lo_y.append(torch.where(cross, iy, torch.full_like(iy, big))[:, None])
-            hi_y.append(torch.where(cross, iy, torch.full_like(iy, -big))[:, None])
-        xmin[crossing] = torch.cat(lo_x, -1).amin(-1)
-        xmax[crossing] = torch.cat(hi_x, -1).amax(-1)
-        ymin[crossing] = torch.cat(lo_y, -1).amin(-1)
-        ymax[crossing] = torch.cat(hi_y, -1).amax(-1)
-    # pixel c has its centre at x_ndc = 2 (c + 0.5) / W - 1; row r at y_ndc = 1 - 2 (r + 0.5) / H.
-    # A small margin keeps centres on the box edge; the edge functions decide exactly.
+    px, py = xs / ws_safe, ys / ws_safe
+    lo_x = [torch.where(front, px, torch.full_like(px, big))]
+    hi_x = [torch.where(front, px, torch.full_like(px, -big))]
+    lo_y = [torch.where(front, py, torch.full_like(py, big))]
+    hi_y = [torch.where(front, py, torch.full_like(py, -big))]
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        wa, wb = ws[:, i], ws[:, j]
+        cross = (wa - NEAR) * (wb - NEAR) < 0
+        t = torch.where(cross, (NEAR - wa) / torch.where(cross, wb - wa, torch.ones_like(wa)), torch.zeros_like(wa))
+        ix = (xs[:, i] + t * (xs[:, j] - xs[:, i])) / NEAR
+        iy = (ys[:, i] + t * (ys[:, j] - ys[:, i])) / NEAR
+        lo_x.append(torch.where(cross, ix, torch.full_like(ix, big))[:, None])
+        hi_x.append(torch.where(cross, ix, torch.full_like(ix, -big))[:, None])
+        lo_y.append(torch.where(cross, iy, torch.full_like(iy, big))[:, None])
+        hi_y.append(torch.where(cross, iy, torch.full_like(iy, -big))[:, None])
+    return (torch.cat(lo_x, -1).amin(-1), torch.cat(hi_x, -1).amax(-1), torch.cat(lo_y, -1).amin(-1),
+            torch.cat(hi_y, -1).amax(-1))
+
+
+def _pixel_box(xmin, xmax, ymin, ymax, h: int, w: int):
+    """Rows/cols ``r0, nr, c0, nc`` of the pixel centres in an NDC box (``nr, nc <= 0``: none).
+
+    Pixel c has its centre at x_ndc = 2 (c + 0.5) / W - 1; row r at y_ndc = 1 - 2 (r + 0.5) / H.
+    A small margin keeps centres on the box edge; the edge functions decide exactly.
+    """
     eps = 1e-3
     c0 = torch.ceil(((xmin + 1) * (w / 2) - 0.5 - eps).clamp(-1, w)).long().clamp(0, w - 1)
     c1 = torch.floor(((xmax + 1) * (w / 2) - 0.5 + eps).clamp(-1, w)).long().clamp(max=w - 1)
     r0 = torch.ceil(((1 - ymax) * (h / 2) - 0.5 - eps).clamp(-1, h)).long().clamp(0, h - 1)
     r1 = torch.floor(((1 - ymin) * (h / 2) - 0.5 + eps).clamp(-1, h)).long().clamp(max=h - 1)
-    return r0, r1, c0, c1
+    return r0, r1 - r0 + 1, c0, c1 - c0 + 1
 
 
-#: boxes up to DENSE_MAX x DENSE_MAX pixels are tested as dense blocks, grouped by power-of-two size
-DENSE_MAX = 16
-_LEVELS = (1, 2, 4, 8, 16)
+#: boxes up to 16 x 16 pixels are tested as dense blocks, grouped by these widths and heights
+_LEVELS = (1, 2, 3, 4, 6, 8, 12, 16)
+_LARGE = len(_LEVELS) ** 2  # class of the boxes enumerated pixel by pixel
+_DROPPED = _LARGE + 1  # class of the triangles that cover no pixel centre
+
+
+def _size_class(nr, nc):
+    lw = sum((nc > lv).long() for lv in _LEVELS)
+    lh = sum((nr > lv).long() for lv in _LEVELS)
+    large = (lw == len(_LEVELS)) | (lh == len(_LEVELS))
+    return torch.where(large, torch.full_like(lw, _LARGE), lw * len(_LEVELS) + lh)
+
+
+@maybe_compiled
+def _setup(flat, h: int, w: int):
+    """Per-triangle set-up: sign-normalised edge functions, tie thresholds, |det|, pixel box, size class.
+
+    A centre exactly on an edge goes to the side whose edge normal (a, b) is "left/top":
+    ``b_k > thr_k`` with ``thr_k = 0``, or ``-tiny`` (i.e. ``b_k >= 0``) on those edges. A
+    shared edge has exactly negated coefficients, so exactly one of its two triangles takes
+    the pixel. Triangles crossing the near plane get a provisional box (``crossing``).
+    """
+    e, det = edge_functions(flat)
+    sgn = torch.where(det < 0, -torch.ones_like(det), torch.ones_like(det))
+    e = e * sgn[:, None, None]  # covered <=> every b_k >= 0
+    ea, eb = e[..., 0], e[..., 1]
+    tie = (ea > 0) | ((ea == 0) & (eb > 0))
+    tiny = torch.finfo(e.dtype).tiny
+    thr = torch.where(tie, torch.full_like(ea, -tiny), torch.zeros_like(ea))
+    xs, ys, ws = flat.unbind(-1)
+    front = ws >= NEAR
+    crossing = ~front.all(-1)
+    ws_safe = torch.where(front, ws, torch.ones_like(ws))
+    qx, qy = xs / ws_safe, ys / ws_safe
+    r0, nr, c0, nc = _pixel_box(qx.amin(-1), qx.amax(-1), qy.amin(-1), qy.amax(-1), h, w)
+    ok = (det != 0) & torch.isfinite(det) & front.any(-1)
+    cls = torch.where(ok & (nr > 0) & (nc > 0), _size_class(nr, nc), torch.full_like(nr, _DROPPED))
+    return e, thr, det.abs(), r0, nr, c0, nc, cls, crossing, ok
 
 
 def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_offset: int = 0,
@@ -136,10 +164,10 @@ def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_off
     """Rasterize triangles into ``zbuf`` in place.
 
     Small triangles (the common case) are tested as dense blocks of candidate
-    pixels, grouped by power-of-two box size, with their per-triangle data
-    broadcast rather than gathered; larger ones enumerate exactly the pixels of
-    their box. Both evaluate the same expression for a pixel, so the result does
-    not depend on the path.
+    pixels, grouped by box size, with their per-triangle data broadcast rather
+    than gathered; larger ones enumerate exactly the pixels of their box. Both
+    evaluate the same expression for a pixel, so the result does not depend on
+    the path.
 
     Args:
         tri: ``(B, T, 3, 3)`` clip-space (x, y, w) of T triangles for each of B views.
@@ -149,44 +177,32 @@ def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_off
     """
     b, t = tri.shape[:2]
     flat = tri.reshape(b * t, 3, 3)
-    e, det = edge_functions(flat)
-    r0, r1, c0, c1 = _screen_bbox(flat, h, w)
-    nr = r1 - r0 + 1
-    nc = c1 - c0 + 1
-    keep = (nr > 0) & (nc > 0) & (det != 0) & torch.isfinite(det)
-    idx = keep.nonzero()[:, 0]
-    if idx.numel() == 0:
+    e, thr, adet, r0, nr, c0, nc, cls, crossing, ok = _setup(flat, h, w)
+    cross = crossing.nonzero()[:, 0]
+    if cross.numel():  # rare: the box of the part in front of the near plane
+        cr0, cnr, cc0, cnc = _pixel_box(*_near_clipped_box(flat[cross]), h, w)
+        r0[cross], nr[cross], c0[cross], nc[cross] = cr0, cnr, cc0, cnc
+        cls[cross] = torch.where(ok[cross] & (cnr > 0) & (cnc > 0), _size_class(cnr, cnc),
+                                 torch.full_like(cnr, _DROPPED))
+    cls = cls.to(torch.uint8)  # sorting bytes is ~6x faster than int64
+    counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
+    if sum(counts[:_DROPPED]) == 0:
         return
-    det = det[idx]
-    e = e[idx] * torch.sign(det)[:, None, None]  # covered <=> every b_k >= 0
-    # a centre exactly on an edge goes to the side whose edge normal (a, b) is "left/top":
-    # b_k > thr_k with thr_k = 0, or -tiny (i.e. b_k >= 0) on those edges. A shared edge has
-    # exactly negated coefficients, so exactly one of its two triangles takes the pixel.
-    ea, eb = e[..., 0], e[..., 1]
-    tie = (ea > 0) | ((ea == 0) & (eb > 0))
-    thr = torch.where(tie, torch.tensor(-torch.finfo(e.dtype).tiny, dtype=e.dtype, device=e.device),
-                      torch.tensor(0.0, dtype=e.dtype, device=e.device))
-    view = idx // t
-    tri_data = _TriangleData(e=e, thr=thr, adet=det.abs(), tid=(idx - view * t) + id_offset,
-                             base=view * (h * w), r0=r0[idx], c0=c0[idx], nr=nr[idx], nc=nc[idx])
-    # size class of each box: (level of its width, level of its height), or "large"
-    lw = sum((tri_data.nc > lv).long() for lv in _LEVELS)  # 0..4 dense, 5 large
-    lh = sum((tri_data.nr > lv).long() for lv in _LEVELS)
-    large = (lw == len(_LEVELS)) | (lh == len(_LEVELS))
-    cls = torch.where(large, torch.full_like(lw, len(_LEVELS) ** 2), lw * len(_LEVELS) + lh)
-    tri_data = tri_data.take(torch.argsort(cls, stable=True))  # classes now contiguous
-    counts = torch.bincount(cls, minlength=len(_LEVELS) ** 2 + 1).tolist()
+    order = torch.argsort(cls, stable=True)[:sum(counts[:_DROPPED])]  # classes contiguous, dropped cut
+    view = order // t
+    td = _TriangleData(e=e[order], thr=thr[order], adet=adet[order], tid=order - view * t + id_offset,
+                       base=view * (h * w), r0=r0[order], c0=c0[order], nr=nr[order], nc=nc[order])
     start = 0
-    for c, cnt in enumerate(counts):
+    for c, cnt in enumerate(counts[:_DROPPED]):
         if cnt == 0:
             continue
-        if c == len(_LEVELS) ** 2:
-            _rasterize_large(tri_data.slice(start, start + cnt), h, w, zbuf, candidate_chunk)
+        if c == _LARGE:
+            _rasterize_large(td.slice(start, start + cnt), h, w, zbuf, candidate_chunk)
         else:
             bw, bh = _LEVELS[c // len(_LEVELS)], _LEVELS[c % len(_LEVELS)]
             per = max(1, candidate_chunk // (bw * bh))
             for k0 in range(start, start + cnt, per):
-                _rasterize_dense(tri_data.slice(k0, min(k0 + per, start + cnt)), bh, bw, h, w, zbuf)
+                _rasterize_dense(td.slice(k0, min(k0 + per, start + cnt)), bh, bw, h, w, zbuf)
         start += cnt
 
 
@@ -213,32 +229,36 @@ class _TriangleData:
 
 def _rasterize_dense(td: _TriangleData, bh: int, bw: int, h: int, w: int, zbuf: torch.Tensor) -> None:
     """Test every pixel of a ``bh x bw`` block at each triangle's box corner."""
-    dev = td.e.device
-    dt = td.e.dtype
+    pix, key = _dense_keys(td.e, td.thr, td.adet, td.tid, td.base, td.r0, td.c0, td.nr, td.nc, bh, bw, h, w)
+    zbuf.scatter_reduce_(0, pix, key, reduce="amin")
+
+
+@maybe_compiled
+def _dense_keys(e, thr, adet, tid, base, r0, c0, nr, nc, bh: int, bw: int, h: int, w: int):
+    """Pixel indices and z-buffer keys (EMPTY where not covered) of the dense blocks, flattened."""
+    dev = e.device
+    dt = e.dtype
     dc = torch.arange(bw, device=dev)
     dr = torch.arange(bh, device=dev)
-    cols = td.c0[:, None] + dc  # (K, bw)
-    rows = td.r0[:, None] + dr  # (K, bh)
-    ok_c = dc < td.nc[:, None]
-    ok_r = dr < td.nr[:, None]
-    cols = torch.where(ok_c, cols, td.c0[:, None])
-    rows = torch.where(ok_r, rows, td.r0[:, None])
-    px = (cols.to(dt) + 0.5) * (2.0 / w) - 1  # (K, bw)
-    py = 1 - (rows.to(dt) + 0.5) * (2.0 / h)  # (K, bh)
-    e = td.e
+    ok_c = dc < nc[:, None]  # (K, bw)
+    ok_r = dr < nr[:, None]  # (K, bh)
+    cols = torch.where(ok_c, c0[:, None] + dc, c0[:, None])
+    rows = torch.where(ok_r, r0[:, None] + dr, r0[:, None])
+    px = (cols.to(dt) + 0.5) * (2.0 / w) - 1
+    py = 1 - (rows.to(dt) + 0.5) * (2.0 / h)
     inside = ok_r[:, :, None] & ok_c[:, None, :]
     s = None
     for k in range(3):
         bk = e[:, k, 0, None, None] * px[:, None, :] + e[:, k, 1, None, None] * py[:, :, None] + e[:, k, 2, None, None]
-        inside &= bk > td.thr[:, k, None, None]
+        inside = inside & (bk > thr[:, k, None, None])
         s = bk if s is None else s + bk
-    inside &= s > 0
-    depth = td.adet[:, None, None] / s
-    inside &= (depth >= NEAR) & (depth <= FAR)
-    key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | td.tid[:, None, None]
+    inside = inside & (s > 0)
+    depth = adet[:, None, None] / s
+    inside = inside & (depth >= NEAR) & (depth <= FAR)
+    key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | tid[:, None, None]
     key = torch.where(inside, key, torch.full_like(key, EMPTY))
-    pix = td.base[:, None, None] + rows[:, :, None] * w + cols[:, None, :]
-    zbuf.scatter_reduce_(0, pix.reshape(-1), key.reshape(-1), reduce="amin")
+    pix = base[:, None, None] + rows[:, :, None] * w + cols[:, None, :]
+    return pix.reshape(-1), key.reshape(-1)
 
 
 def _rasterize_large(td: _TriangleData, h: int, w: int, zbuf: torch.Tensor, candidate_chunk: int) -> None:

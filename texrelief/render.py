@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 
 from ._checks import TexreliefError
+from ._compile import compiling
 from .cameras import Cameras
 from .gbuffer import GBuffer, Surface, grid_surface
 from .grid import Heightfield, block_triangles_clip, make_heightfield, vertex_normals
@@ -128,7 +129,7 @@ def rasterize_grid(hf: Heightfield, cameras: Cameras, triangles_per_block: int =
 
 
 def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: int | None = None,
-           keep_gbuffer: bool = False, progress=None) -> RenderResult:
+           keep_gbuffer: bool = False, progress=None, compile: bool = False) -> RenderResult:
     """Render every camera of ``cameras`` of ``scene``.
 
     Args:
@@ -138,6 +139,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         batch_size: views rendered at once (default: about 1M pixels per chunk).
         keep_gbuffer: also return the raw G-buffer.
         progress: optional callable ``progress(done_views, total_views)``.
+        compile: run the hot stages through ``torch.compile`` (see :mod:`texrelief._compile`;
+            the first call compiles for tens of seconds).
 
     Returns:
         A :class:`RenderResult` on the scene's device and dtype.
@@ -166,7 +169,7 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         batch_size = max(1, PIXELS_PER_CHUNK // hw)
     if batch_size < 1:
         raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
-    with _flush_denormals():
+    with _flush_denormals(), compiling(compile):
         prep = _Prepared(scene, device, dtype)
         parts = []
         for s0 in range(0, b, batch_size):

@@ -6,7 +6,16 @@ from __future__ import annotations
 
 import torch
 
+from ._compile import maybe_compiled
+
 NORMAL_MODES = ("flat", "geometry", "map")
+
+
+def normalize3(x: torch.Tensor, eps: float = 1e-30) -> torch.Tensor:
+    """``x / |x|`` over the last dimension of size 3, in plain elementwise ops
+    (``F.normalize``'s vector norm is several times slower on CPU for 3-vectors)."""
+    x0, x1, x2 = x.unbind(-1)
+    return x * torch.rsqrt((x0 * x0 + x1 * x1 + x2 * x2).clamp(min=eps))[..., None]
 
 
 def tbn_to_world(n_t: torch.Tensor) -> torch.Tensor:
@@ -30,7 +39,7 @@ def shading_normal(mode: str, geometry_normal: torch.Tensor, tangent_normal: tor
     if mode == "geometry":
         return geometry_normal
     if mode == "map":
-        return torch.nn.functional.normalize(tbn_to_world(tangent_normal), dim=-1, eps=1e-12)
+        return normalize3(tbn_to_world(tangent_normal))
     raise ValueError(f"normal: expected one of {', '.join(NORMAL_MODES)}, got {mode!r}")
 
 
@@ -39,7 +48,7 @@ def decode_normal(rgb: torch.Tensor, flip_green: bool = False) -> torch.Tensor:
     n = rgb * 2 - 1
     if flip_green:
         n = torch.stack([n[..., 0], -n[..., 1], n[..., 2]], -1)
-    return torch.nn.functional.normalize(n, dim=-1, eps=1e-12)
+    return normalize3(n)
 
 
 def _power(x: torch.Tensor, e) -> torch.Tensor:
@@ -59,6 +68,7 @@ def _power(x: torch.Tensor, e) -> torch.Tensor:
     return torch.where(x < thresh, torch.zeros_like(y), y)
 
 
+@maybe_compiled
 def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None, model="phong"):
     """Report equations 1-4 with the AO map on the ambient term.
 
@@ -74,7 +84,7 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
     Returns:
         ``(..., 3)`` colour clamped to [0, 1].
     """
-    v = torch.nn.functional.normalize(eye - position, dim=-1, eps=1e-20)
+    v = normalize3(eye - position)
     ia = ka if ao is None else ka * ao
     diffuse = torch.zeros_like(albedo)
     spec = torch.zeros_like(albedo)
@@ -82,12 +92,12 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
         vec = torch.as_tensor(vec, dtype=position.dtype, device=position.device)
         col = torch.as_tensor(color, dtype=position.dtype, device=position.device)
         if kind == "point":
-            ul = torch.nn.functional.normalize(vec - position, dim=-1, eps=1e-20)
+            ul = normalize3(vec - position)
         else:
-            ul = torch.nn.functional.normalize(-vec, dim=-1).expand_as(position)
+            ul = normalize3(-vec).expand_as(position)
         ndl = (normal * ul).sum(-1, keepdim=True)
         if model == "blinn":
-            hv = torch.nn.functional.normalize(ul + v, dim=-1, eps=1e-20)
+            hv = normalize3(ul + v)
             base = (normal * hv).sum(-1, keepdim=True)
         else:
             r = 2 * ndl * normal - ul

@@ -63,7 +63,7 @@ STUDY_LIGHT = Light(type="directional", direction=(-0.3, -1.0, -0.4))
 CAMERA_DISTANCE = 8.0
 #: half the width of the ground strip framed horizontally (world units)
 HALF_WIDTH = 1.1
-MODE_STYLE = {"offset": ("tab:red", "-"), "offset_limited": ("tab:orange", "--"), "steep": ("tab:green", "-"),
+MODE_STYLE = {"none": ("0.55", "-."), "offset": ("tab:red", "-"), "offset_limited": ("tab:orange", "--"), "steep": ("tab:green", "-"),
               "occlusion": ("tab:blue", "-"), "relief": ("tab:purple", ":")}
 
 
@@ -118,6 +118,22 @@ def uv_error_texels(a: RenderResult, b: RenderResult, mask: torch.Tensor, textur
     return d.norm(dim=-1) * float(texture_size)
 
 
+def error_jump_texels(a: RenderResult, b: RenderResult, mask: torch.Tensor, texture_size: int) -> torch.Tensor:
+    """Jumps of the uv error between neighbouring pixels, ``(N,)`` texels.
+
+    For every pair of horizontally or vertically adjacent pixels both in ``mask``,
+    ``|e(p) - e(q)|`` with ``e = (uv_a - uv_b) * texture_size``. A uv' that is off
+    by a smooth amount (a shifted or flattened but coherent texture) has small
+    jumps; one that tears the texture apart -- the "leaking" streaks -- has large ones.
+    """
+    e = (a.uv - b.uv).permute(0, 2, 3, 1) * float(texture_size)
+    h = mask[:, :, 1:] & mask[:, :, :-1]
+    v = mask[:, 1:, :] & mask[:, :-1, :]
+    dx = (e[:, :, 1:] - e[:, :, :-1]).norm(dim=-1)[h]
+    dy = (e[:, 1:, :] - e[:, :-1, :]).norm(dim=-1)[v]
+    return torch.cat([dx, dy])
+
+
 def masked_psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> float:
     """PSNR (dB, kornia) of image ``a`` against ``b`` (each ``(B, 3, H, W)``) over the pixels of
     ``mask`` ``(B, H, W)``: one MSE pooled over those pixels and channels (nan if none)."""
@@ -132,9 +148,11 @@ def masked_psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> float:
 def ideal_parallax_rgb(scene: Scene, cameras: Cameras, flat: RenderResult, uv_true: torch.Tensor) -> torch.Tensor:
     """What a perfect parallax mode would draw: the flat render's base points shaded with the true uv.
 
-    Returns ``(B, 3, H, W)``. Its PSNR against the truth is the floor of the image
-    error: the part that is not uv error (the view vector at the base point is not
-    the one at the true point of the relief; the truth's grid is piecewise linear).
+    Returns ``(B, 3, H, W)``. Its PSNR against the truth is the part of the image
+    error that is not uv error. With the study's directional light it is none: the
+    base point and the true point lie on the same view ray, so they have the same
+    view vector, and everything else of the shading is a function of uv (the
+    study records it as ``psnr_ideal`` to show this; it is float rounding, > 250 dB).
     """
     from .sampling import prepare, sample
     from .shading import decode_normal, phong, shading_normal
@@ -155,11 +173,14 @@ def ideal_parallax_rgb(scene: Scene, cameras: Cameras, flat: RenderResult, uv_tr
 class StudyResult:
     """The numbers of :func:`parallax_study`.
 
-    ``uv_mean[preset][mode]``, ``uv_median``, ``uv_p90`` (texels) and ``psnr``
-    (dB) are lists over ``elevations``; ``pixels[preset]`` is the number of
+    ``uv_mean[preset][mode]``, ``uv_median``, ``uv_p90`` (texels), ``uv_jump``
+    (texels, see :func:`error_jump_texels`) and ``psnr`` (dB) are lists over
+    ``elevations``; ``pixels[preset]`` is the number of
     compared pixels at each elevation (the same for every mode);
     ``psnr_ideal[preset]`` the PSNR a perfect parallax would reach (see
-    :func:`ideal_parallax_rgb`). ``nan`` where no pixel is compared.
+    :func:`ideal_parallax_rgb`). ``nan`` where no pixel is compared. With
+    ``baseline`` (``"none"``) the dicts also hold the flat texture without
+    parallax, as a reference (it is not in ``modes``).
     """
 
     elevations: list
@@ -171,13 +192,20 @@ class StudyResult:
     height_scale: float
     layers: int
     dtype: str
+    baseline: str | None = "none"
     uv_mean: dict = field(default_factory=dict)
     uv_median: dict = field(default_factory=dict)
     uv_p90: dict = field(default_factory=dict)
+    uv_jump: dict = field(default_factory=dict)
     psnr: dict = field(default_factory=dict)
     psnr_ideal: dict = field(default_factory=dict)
     pixels: dict = field(default_factory=dict)
     seconds: float = 0.0
+
+    @property
+    def columns(self) -> list:
+        """The baseline (if any) then the modes: every key of the per-preset dicts."""
+        return ([self.baseline] if self.baseline else []) + list(self.modes)
 
     def value(self, metric: str, preset: str, mode: str, elevation: float) -> float:
         """One number, e.g. ``value("uv_mean", "bricks", "relief", 10)``."""
@@ -192,21 +220,20 @@ class StudyResult:
             json.dump(_finite(self.to_dict()), f, indent=1)
 
     def table_markdown(self, preset: str) -> str:
-        """A markdown table: one row per elevation, mean / p90 uv error and PSNR per mode."""
-        head = "| elevation | " + " | ".join(f"{m} uv mean / p90 (texels), PSNR (dB)" for m in self.modes) + \
-               " | ideal PSNR | pixels |"
-        sep = "|---:|" + "---:|" * (len(self.modes) + 2)
+        """A markdown table, one row per elevation; per mode ``mean / p90 / jump`` uv error (texels)
+        and PSNR (dB)."""
+        head = "| elev. | pixels | " + " | ".join(f"`{m}` uv mean / p90 / jump, PSNR" for m in self.columns) + " |"
+        sep = "|---:|---:|" + "---:|" * len(self.columns)
         rows = [head, sep]
         for i, e in enumerate(self.elevations):
-            cells = [f"{self.uv_mean[preset][m][i]:.2f} / {self.uv_p90[preset][m][i]:.1f}, "
-                     f"{self.psnr[preset][m][i]:.1f}" for m in self.modes]
-            rows.append(f"| {e:g} | " + " | ".join(cells) + f" | {self.psnr_ideal[preset][i]:.1f} | "
-                        f"{self.pixels[preset][i]} |")
+            cells = [f"{self.uv_mean[preset][m][i]:.2f} / {self.uv_p90[preset][m][i]:.1f} / "
+                     f"{self.uv_jump[preset][m][i]:.2f}, {self.psnr[preset][m][i]:.1f} dB" for m in self.columns]
+            rows.append(f"| {e:g}° | {self.pixels[preset][i]} | " + " | ".join(cells) + " |")
         return "\n".join(rows)
 
     def plot(self, path, dpi: int = 110) -> None:
-        """Write the error-against-elevation plot: per preset, mean and 90th-percentile uv error
-        (texels, log scale) and PSNR, one line per mode (PSNR also of a perfect parallax, dashed gray)."""
+        """Write the error-against-elevation plot: per preset, the mean uv error and its mean jump
+        between neighbouring pixels (texels, log scale) and the PSNR, one line per mode."""
         import matplotlib
         matplotlib.use("Agg", force=False)
         import matplotlib.pyplot as plt
@@ -216,18 +243,16 @@ class StudyResult:
         el = self.elevations
         for r, p in enumerate(self.presets):
             for c, (metric, title) in enumerate((("uv_mean", "mean uv error (texels)"),
-                                                 ("uv_p90", "90th percentile uv error (texels)"),
+                                                 ("uv_jump", "uv-error jump between neighbours (texels)"),
                                                  ("psnr", "PSNR against the truth (dB)"))):
                 ax = axes[r][c]
-                for m in self.modes:
+                for m in self.columns:
                     color, ls = MODE_STYLE.get(m, (None, "-"))
                     ys = getattr(self, metric)[p][m]
                     if metric != "psnr":
                         ys = [max(y, 1e-3) if y == y else y for y in ys]
                     ax.plot(el, ys, ls, color=color, marker="o", ms=3.5, lw=1.6, label=m)
-                if metric == "psnr":
-                    ax.plot(el, self.psnr_ideal[p], ":", color="0.45", lw=1.2, label="perfect uv (floor)")
-                else:
+                if metric != "psnr":
                     ax.set_yscale("log")
                     ax.axhline(1.0, color="0.6", lw=0.8, ls=":")
                 ax.set_title(f"{p}: {title}", fontsize=10)
@@ -257,7 +282,8 @@ def _finite(x):
 
 def parallax_study(elevations=DEFAULT_ELEVATIONS, presets=DEFAULT_PRESETS, modes=MODES, size: int = 256,
                    grid: int = 1000, texture_size: int = 512, height_scale: float = STUDY_HEIGHT_SCALE,
-                   layers: int = 32, dtype=torch.float64, device=None, progress: bool = False) -> StudyResult:
+                   layers: int = 32, dtype=torch.float64, device=None, progress: bool = False,
+                   baseline: bool = True) -> StudyResult:
     """Measure every parallax mode against the displaced geometry (see the module docstring).
 
     Args:
@@ -273,6 +299,7 @@ def parallax_study(elevations=DEFAULT_ELEVATIONS, presets=DEFAULT_PRESETS, modes
             from far away leaves a few pixel-sized holes, which would count as truth errors).
         device: torch device (default CPU).
         progress: show a tqdm bar.
+        baseline: also measure the flat texture without parallax (mode ``none``), as a reference.
 
     Returns:
         A :class:`StudyResult`.
@@ -301,7 +328,7 @@ def parallax_study(elevations=DEFAULT_ELEVATIONS, presets=DEFAULT_PRESETS, modes
                                  f"(expected some of {', '.join(MODES)})")
     res = StudyResult(elevations=elevations, presets=presets, modes=modes, size=int(size), grid=int(grid),
                       texture_size=int(texture_size), height_scale=float(height_scale), layers=int(layers),
-                      dtype=str(dtype).replace("torch.", ""))
+                      dtype=str(dtype).replace("torch.", ""), baseline="none" if baseline else None)
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -311,8 +338,8 @@ def parallax_study(elevations=DEFAULT_ELEVATIONS, presets=DEFAULT_PRESETS, modes
         for p in presets:
             mat = Material.preset(p, size=texture_size, device=device, dtype=dtype)
             top = height_scale * float(mat.height.max())
-            for k in ("uv_mean", "uv_median", "uv_p90", "psnr"):
-                getattr(res, k)[p] = {m: [] for m in modes}
+            for k in ("uv_mean", "uv_median", "uv_p90", "uv_jump", "psnr"):
+                getattr(res, k)[p] = {m: [] for m in res.columns}
             res.psnr_ideal[p], res.pixels[p] = [], []
             tscene = truth_scene(mat, grid, height_scale)
             for e in elevations:
@@ -321,7 +348,7 @@ def parallax_study(elevations=DEFAULT_ELEVATIONS, presets=DEFAULT_PRESETS, modes
                 cams = study_cameras(e, size, height_scale, device=device, dtype=dtype)
                 truth = render(tscene, cams)
                 both = None
-                for m in modes:
+                for m in res.columns:
                     par = render(parallax_scene(mat, m, height_scale, layers), cams)
                     if both is None:
                         both = truth.mask & entry_inside(par, cams, top)
@@ -336,8 +363,10 @@ def parallax_study(elevations=DEFAULT_ELEVATIONS, presets=DEFAULT_PRESETS, modes
                         res.uv_mean[p][m].append(float(err.mean()))
                         res.uv_median[p][m].append(float(q[0]))
                         res.uv_p90[p][m].append(float(q[1]))
+                        jump = error_jump_texels(par, truth, mask, texture_size)
+                        res.uv_jump[p][m].append(float(jump.mean()) if jump.numel() else float("nan"))
                     else:
-                        for k in ("uv_mean", "uv_median", "uv_p90"):
+                        for k in ("uv_mean", "uv_median", "uv_p90", "uv_jump"):
                             getattr(res, k)[p][m].append(float("nan"))
                     res.psnr[p][m].append(masked_psnr(par.rgb, truth.rgb, mask))
                 if bar is not None:

@@ -1,0 +1,276 @@
+"""texrelief.data: the randomisation spec, per-sample parameters, labels, datasets and tar members."""
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from texrelief import render, scene_from_dict
+from texrelief._checks import SceneError
+from texrelief.data import (DEFAULT_SPEC, RenderDataset, RenderIterableDataset, collate, decode_sample, default_spec,
+                            draw, encode_sample, load_spec, render_samples, sample_seed, spec_from_dict, spec_to_dict)
+from texrelief.output import to_uint8
+
+BUFFERS = ("rgb", "mask", "depth", "normal", "uv", "position")
+
+
+def tiny(**over):
+    """A spec that renders in milliseconds; both presets at a small size."""
+    d = {"materials": [{"preset": "stones", "size": 16}, {"preset": "bricks", "size": 16}], "grid": 6,
+         "image": {"width": 20, "height": 16}}
+    d.update(over)
+    return spec_from_dict(d)
+
+
+# ----------------------------------------------------------------------------- spec
+
+def test_default_spec_is_both_presets_orbit_views_random_lights():
+    s = default_spec()
+    assert [m["preset"] for m in s.materials] == ["stones", "bricks"]
+    assert s.camera.azimuth == (0.0, 360.0) and s.light.azimuth == (0.0, 360.0)
+    assert s.sizes == ((256, 256),)
+    assert spec_from_dict(spec_to_dict(s)) == s
+    assert spec_from_dict({}) == s  # every key optional
+
+
+def test_spec_forms_numbers_ranges_and_choices():
+    s = spec_from_dict({"height_scale": 0.15, "normal": ["map", "geometry"], "parallax": {"mode": ["none", "relief"]},
+                        "light": {"color": [1, 0.5, 0.25]}, "image": {"sizes": [[32, 24], [16, 16]]}})
+    assert s.height_scale == (0.15, 0.15) and s.normal == ("map", "geometry") and s.parallax == ("none", "relief")
+    assert s.light.color == ((1.0, 0.5, 0.25), (1.0, 0.5, 0.25)) and s.sizes == ((32, 24), (16, 16))
+    assert spec_from_dict(json.loads(json.dumps(spec_to_dict(s)))) == s
+
+
+@pytest.mark.parametrize("d, match", [
+    ({"cameras": []}, r"unknown key 'cameras'"),
+    ({"camera": {"elevation": [10, 95]}}, r"camera\.elevation\[1\]: expected a value in \[-90, 90\], got 95"),
+    ({"camera": {"distance": [3, 2]}}, r"camera\.distance: low 3 is above high 2"),
+    ({"camera": {"fov_y": [0, 40]}}, r"camera\.fov_y\[0\]: expected a value in \(0"),
+    ({"camera": {"azimuth": [0, 1, 2]}}, r"camera\.azimuth: expected a number or a range \[low, high\]"),
+    ({"light": {"color": [[1, 1, 1], [0.5, 1, 1]]}}, r"light\.color: low .* is above high"),
+    ({"light": {"color": [-1, 1, 1]}}, r"light\.color: colour components must be >= 0"),
+    ({"light": {"spin": 1}}, r"unknown key 'light\.spin'"),
+    ({"materials": []}, r"materials: expected a non-empty list"),
+    ({"materials": [{"preset": "wood"}]}, r"materials\[0\]\.preset: expected one of stones, bricks, got 'wood'"),
+    ({"materials": [{"preset": "stones", "albedo": "a.png"}]}, r"materials\[0\]: expected exactly one of"),
+    ({"materials": [{"albedo": "nope.png"}]}, r"materials\[0\]\.albedo: .*nope\.png: no such file"),
+    ({"materials": [{"folder": "nope"}]}, r"materials\[0\]\.folder: .*nope: no such folder"),
+    ({"parallax": {"mode": ["none", "wobble"]}}, r"parallax\.mode\[1\]: expected one of none, offset"),
+    ({"parallax": {"layers": 0}}, r"parallax\.layers: expected an integer in \[1, 4096\]"),
+    ({"phong": {"ka": -1}}, r"phong\.ka: expected a value in \[0"),
+    ({"height_scale": [0.1, "x"]}, r"height_scale\[1\]: expected a number, got str"),
+    ({"image": {"sizes": [[32, 24]], "width": 8}}, r"image\.sizes: give either"),
+    ({"image": {"width": 0}}, r"image\.width: expected an integer in \[1"),
+    ({"seed": -1}, r"seed: expected an integer in \[0"),
+])
+def test_bad_specs_name_the_key(tmp_path, d, match):
+    with pytest.raises(SceneError, match=match):
+        spec_from_dict(d, base_dir=str(tmp_path))
+
+
+def test_spec_file_errors_name_the_file(tmp_path):
+    p = tmp_path / "spec.json"
+    p.write_text('{"camera": {"jitter": -1}}')
+    with pytest.raises(SceneError, match=r"spec\.json: camera\.jitter: expected a value in \[0"):
+        load_spec(p)
+    p.write_text('{"camera": ')
+    with pytest.raises(SceneError, match=r"spec\.json: not valid JSON"):
+        load_spec(p)
+    with pytest.raises(SceneError, match=r"missing\.json: no such spec file"):
+        load_spec(tmp_path / "missing.json")
+
+
+def _png(path, shape=(4, 4, 3)):
+    import imageio.v3 as iio
+    iio.imwrite(path, np.full(shape, 128, np.uint8))
+
+
+def test_material_folders_and_folders_of_folders(tmp_path):
+    rock = tmp_path / "rock"
+    rock.mkdir()
+    for f in ("Rock_Color.png", "Rock_Displacement.png", "Rock_NormalDX.png", "Rock_Roughness.png", "notes.txt"):
+        _png(rock / f) if f.endswith(".png") else (rock / f).write_text("x")
+    lib = tmp_path / "lib"
+    for sub in ("b", "a"):
+        (lib / sub).mkdir(parents=True)
+        _png(lib / sub / "albedo.png")
+        _png(lib / sub / "height.png", (4, 4))
+        _png(lib / sub / "normal_gl.png")
+        _png(lib / sub / "normal_dx.png")
+    (tmp_path / "spec.json").write_text(json.dumps({"materials": [{"folder": "rock"}, {"folder": "lib"},
+                                                                  {"albedo": "rock/Rock_Color.png", "name": "c"}]}))
+    s = load_spec(tmp_path / "spec.json")
+    names = [m["name"] for m in s.materials]
+    assert names == ["rock", "lib/a", "lib/b", "c"]
+    assert s.materials[0]["albedo"] == str(rock / "Rock_Color.png")
+    assert s.materials[0]["height"] == str(rock / "Rock_Displacement.png")
+    assert s.materials[0]["flip_green"] is True  # only a DirectX normal map
+    assert "ao" not in s.materials[0]
+    assert s.materials[1]["normal"] == str(lib / "a" / "normal_gl.png") and s.materials[1]["flip_green"] is False
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SceneError, match=r"materials\[0\]\.folder: .*empty: holds no maps"):
+        spec_from_dict({"materials": [{"folder": "empty"}]}, base_dir=str(tmp_path))
+    _png(rock / "rock_albedo.png")
+    with pytest.raises(SceneError, match=r"both Rock_Color\.png and rock_albedo\.png look like the albedo map"):
+        spec_from_dict({"materials": [{"folder": "rock"}]}, base_dir=str(tmp_path))
+
+
+# ----------------------------------------------------------------------------- parameters
+
+def test_each_sample_depends_on_seed_and_index_only():
+    s = tiny(camera={"elevation": [10, 80]}, height_scale=[0.05, 0.3], normal=["map", "flat"],
+             image={"sizes": [[20, 16], [8, 8]]})
+    later = [draw(s, i) for i in (7, 3, 0)]
+    assert [draw(s, i) for i in (0, 3, 7)] == later[::-1]
+    assert draw(s, 3) != draw(s, 4)
+    assert draw(spec_from_dict({**spec_to_dict(s), "seed": 1}), 3) != draw(s, 3)
+    # pinned: a change here changes every dataset ever generated (blake2b of (seed, index), then torch's CPU
+    # Mersenne Twister in float64)
+    assert sample_seed(0, 3) == 179640506148643295
+    assert draw(default_spec(), 0).azimuth == 132.87615913569604
+    ps = [draw(s, i) for i in range(200)]
+    assert {p.material for p in ps} == {0, 1} and {p.normal for p in ps} == {"map", "flat"}
+    assert {(p.width, p.height) for p in ps} == {(20, 16), (8, 8)}
+    for p in ps:
+        assert 10 <= p.elevation <= 80 and 0.05 <= p.height_scale <= 0.3 and 0 <= p.azimuth <= 360
+        assert abs(p.target[0]) <= 0.2 and abs(p.target[2]) <= 0.2 and p.target[1] == 0
+        assert math.isclose(math.dist(p.light_position, (0, 0, 0)), p.light_distance, rel_tol=1e-12)
+        assert all(0.7 <= c <= 1 for c in p.light_color)
+
+
+def test_fixed_ranges_give_their_value():
+    s = tiny(camera={"azimuth": 30, "elevation": 90, "distance": 2, "fov_y": 40, "jitter": 0},
+             light={"azimuth": 0, "elevation": 90, "distance": 2, "color": [1, 1, 1]}, height_scale=0.2)
+    p = draw(s, 5)
+    assert (p.azimuth, p.elevation, p.distance, p.fov_y, p.height_scale) == (30, 90, 2, 40, 0.2)
+    assert p.target == (0.0, 0.0, 0.0) and p.light_color == (1, 1, 1)
+    (smp,) = render_samples(s, [5])  # straight above: spherical() picks the up vector
+    assert smp["mask"].any()
+
+
+# ----------------------------------------------------------------------------- labels
+
+def test_sample_has_every_label_with_its_shape(device):
+    s = tiny()
+    smp = render_samples(s, [0], device)[0]
+    shapes = {"rgb": (3, 16, 20), "mask": (16, 20), "depth": (16, 20), "normal": (3, 16, 20), "uv": (2, 16, 20),
+              "position": (3, 16, 20), "K": (3, 3), "extrinsics": (3, 4), "light_position": (3,), "light_color": (3,)}
+    for k, shape in shapes.items():
+        assert tuple(smp[k].shape) == shape, k
+        assert smp[k].device.type == torch.device(device).type
+    assert smp["mask"].dtype == torch.bool and smp["rgb"].dtype == torch.float32
+    assert smp["key"] == "000000000" and smp["index"] == 0 and smp["material"] in ("stones", "bricks")
+    p = smp["params"]
+    for k in ("seed", "material", "normal", "height_scale", "parallax", "image", "camera", "light", "K", "extrinsics",
+              "scene"):
+        assert k in p, k
+    assert json.loads(json.dumps(p)) == p  # plain JSON
+    assert torch.equal(torch.tensor(p["K"]), smp["K"].cpu())
+
+
+def test_intrinsics_extrinsics_and_depth_agree_with_the_buffers():
+    """Project each drawn world point with K [R | t]: it lands on its pixel centre at its depth."""
+    s = tiny(image={"width": 24, "height": 18})
+    for smp in render_samples(s, [1, 2]):
+        m = smp["mask"]
+        assert m.sum() > 50
+        pts = smp["position"].permute(1, 2, 0)[m].double()           # (P, 3) world
+        cam = pts @ smp["extrinsics"][:, :3].double().T + smp["extrinsics"][:, 3].double()
+        pix = cam @ smp["K"].double().T
+        r, c = torch.nonzero(m, as_tuple=True)
+        # float32 buffers and matrices: a few 1e-4 of a pixel / of a world unit
+        assert torch.allclose(pix[:, 0] / pix[:, 2], c.double(), atol=5e-3)
+        assert torch.allclose(pix[:, 1] / pix[:, 2], r.double(), atol=5e-3)
+        assert torch.allclose(cam[:, 2], smp["depth"][m].double(), atol=1e-4)
+        assert torch.allclose(smp["normal"].norm(dim=0)[m], torch.ones(()), atol=1e-5)
+
+
+def test_the_scene_in_the_params_renders_the_same_image():
+    s = tiny(parallax={"mode": "offset"})
+    smp = render_samples(s, [3])[0]
+    scene, cams = scene_from_dict(smp["params"]["scene"])
+    res = render(scene, cams)
+    assert torch.equal(res.rgb[0], smp["rgb"]) and torch.equal(res.depth[0], smp["depth"])
+
+
+def test_samples_sharing_a_scene_render_together_as_they_do_alone():
+    s = tiny(materials=[{"preset": "bricks", "size": 16}], height_scale=0.2,
+             light={"azimuth": 10, "elevation": 60, "distance": 2, "color": [1, 1, 1]})
+    together = render_samples(s, range(4), batch_size=4)
+    for i, smp in enumerate(together):
+        alone = render_samples(s, [i])[0]
+        for k in BUFFERS:
+            # the same arithmetic per view; batched matmuls may round differently in the last bit
+            assert torch.allclose(smp[k].float(), alone[k].float(), atol=1e-5), k
+
+
+# ----------------------------------------------------------------------------- datasets
+
+def test_map_dataset_items_and_batches():
+    s = tiny()
+    ds = RenderDataset(s, length=3, start=10)
+    assert len(ds) == 3 and ds[0]["index"] == 10 and ds[-1]["index"] == 12
+    with pytest.raises(IndexError):
+        ds[3]
+    items = ds.__getitems__([2, 0])
+    assert [x["index"] for x in items] == [12, 10]
+    assert torch.equal(items[1]["rgb"], ds[0]["rgb"])
+    b = collate(items)
+    assert b["rgb"].shape == (2, 3, 16, 20) and b["index"].tolist() == [12, 10] and len(b["params"]) == 2
+
+
+def test_dataloader_with_two_workers_yields_each_index_once():
+    s = tiny(image={"width": 8, "height": 8}, grid=2)
+    ds = RenderDataset(s, length=7)
+    dl = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2, collate_fn=collate, shuffle=True,
+                                     generator=torch.Generator().manual_seed(0))
+    seen = [i for b in dl for i in b["index"].tolist()]
+    assert sorted(seen) == list(range(7))
+    it = RenderIterableDataset(s, count=9, chunk=2)
+    dl = torch.utils.data.DataLoader(it, batch_size=3, num_workers=2, collate_fn=collate)
+    got = {}
+    for b in dl:
+        for i, rgb in zip(b["index"].tolist(), b["rgb"]):
+            assert i not in got
+            got[i] = rgb
+    assert sorted(got) == list(range(9))
+    assert torch.equal(got[5], ds[5]["rgb"])  # the same sample whichever dataset or worker renders it
+
+
+@pytest.mark.parametrize("count, chunk, world", [(9, 2, 2), (10, 3, 3), (1, 4, 2), (12, 1, 5), (0, 2, 2)])
+def test_iterable_ranks_split_without_overlap_and_length_is_right(count, chunk, world):
+    s = tiny(image={"width": 2, "height": 2}, grid=1, materials=[{"preset": "stones", "size": 8}])
+    seen = []
+    for rank in range(world):
+        ds = RenderIterableDataset(s, count=count, start=100, chunk=chunk, rank=rank, world_size=world)
+        idx = [x["index"] for x in ds]
+        assert len(idx) == len(ds)
+        seen += idx
+    assert sorted(seen) == list(range(100, 100 + count))
+
+
+def test_endless_iterable_dataset():
+    s = tiny(image={"width": 2, "height": 2}, grid=1)
+    it = iter(RenderIterableDataset(s))
+    assert [next(it)["index"] for _ in range(3)] == [0, 1, 2]
+    with pytest.raises(TypeError, match="endless"):
+        len(RenderIterableDataset(s))
+
+
+# ----------------------------------------------------------------------------- tar members
+
+def test_encode_decode_round_trip_and_same_bytes():
+    s = tiny()
+    smp = render_samples(s, [4])[0]
+    raw = encode_sample(smp)
+    assert raw["__key__"] == "000000004" and set(raw) == {"__key__", "png", "npz", "json"}
+    assert encode_sample(render_samples(s, [4])[0]) == raw  # no timestamps anywhere
+    back = decode_sample(raw)
+    assert set(back) == set(smp)
+    assert torch.equal(back["rgb"], torch.from_numpy(to_uint8(smp["rgb"].numpy())).float() / 255)
+    for k in ("mask", "depth", "normal", "uv", "position", "K", "extrinsics", "light_position", "light_color"):
+        assert back[k].dtype == smp[k].dtype and torch.equal(back[k], smp[k]), k
+    assert back["params"] == smp["params"]
+    stored = encode_sample(smp, compress=False)
+    assert len(stored["npz"]) > len(raw["npz"]) and torch.equal(decode_sample(stored)["depth"], smp["depth"])
