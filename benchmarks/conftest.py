@@ -1,0 +1,63 @@
+"""Shared set-up of the benchmarks: device, threads and the machine record.
+
+Environment: ``TEXRELIEF_BENCH_DEVICE`` (default cpu), ``TEXRELIEF_BENCH_THREADS``
+(comma list, default ``1,2``), ``TEXRELIEF_BENCH_COMPILE=1`` to add the
+torch.compile variants, ``TEXRELIEF_BENCH_HUGE=1`` for the 10000x10000 grid.
+Every benchmark records device, torch version, threads and the git commit in
+``extra_info``; views/s is ``extra_info['views_per_s']`` (from the median).
+"""
+import os
+import platform
+import subprocess
+
+import pytest
+import torch
+
+DEVICE = torch.device(os.environ.get("TEXRELIEF_BENCH_DEVICE", "cpu"))
+THREADS = [int(t) for t in os.environ.get("TEXRELIEF_BENCH_THREADS", "1,2").split(",") if t]
+
+
+def commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=os.path.dirname(__file__), timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+COMMIT = commit()
+
+
+def sync():
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize(DEVICE)
+
+
+def machine_info(threads: int) -> dict:
+    name = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else platform.processor() or platform.machine()
+    return {"device": str(DEVICE), "device_name": name, "torch": torch.__version__, "threads": threads,
+            "commit": COMMIT, "cpus": os.cpu_count()}
+
+
+@pytest.fixture(params=THREADS, ids=lambda t: f"threads{t}")
+def threads(request):
+    old = torch.get_num_threads()
+    torch.set_num_threads(request.param)
+    yield request.param
+    torch.set_num_threads(old)
+
+
+def run_views(benchmark, fn, views: int, threads: int, rounds: int = 5, **extra):
+    """Benchmark ``fn`` (synchronised), one warm-up, and record views/s from the median."""
+    def call():
+        out = fn()
+        sync()
+        return out
+    call()  # warm-up (and compilation for the compiled variants)
+    benchmark.pedantic(call, rounds=rounds, iterations=1, warmup_rounds=0)
+    med = benchmark.stats.stats.median
+    benchmark.extra_info.update(machine_info(threads))
+    benchmark.extra_info.update(extra)
+    benchmark.extra_info["views"] = views
+    benchmark.extra_info["views_per_s"] = views / med
+    benchmark.extra_info["ms_per_view"] = 1000 * med / views

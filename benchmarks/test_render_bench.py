@@ -1,0 +1,74 @@
+"""Render speed: the default scene, parallax, the 1000x1000 grid, batching (issues 2 and 3).
+
+Run ``pytest benchmarks/ --benchmark-only`` (see conftest.py for the environment
+variables). Set-up (materials, cameras) is outside the timed part; each case is
+warmed up once; views/s is in ``extra_info``. Ratios that a target is stated in
+(POM vs no parallax, one batched call vs one call per view) are benchmarks of
+their own in the same run, so compare their medians.
+"""
+import os
+
+import pytest
+import torch
+
+from conftest import DEVICE, run_views
+from texrelief import Cameras, Material, Parallax, Scene, render
+
+COMPILE = [False, True] if os.environ.get("TEXRELIEF_BENCH_COMPILE") == "1" else [False]
+
+
+@pytest.fixture(scope="module")
+def stones():
+    return Material.preset("stones", device=DEVICE)
+
+
+@pytest.fixture(scope="module")
+def bricks():
+    return Material.preset("bricks", device=DEVICE)
+
+
+def orbit(n, size=256):
+    return Cameras.orbit(n, elevation=40.0, distance=3.2, azimuth0=20.0, width=size, height=size, device=DEVICE)
+
+
+@pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
+@pytest.mark.parametrize("views", [1, 8, 16, 32])
+def test_default_scene(benchmark, threads, stones, views, compile_):
+    """The default scene: 100x100 displaced grid, normal map, AO, Phong, 256x256."""
+    benchmark.group = "default-256"
+    scene = Scene(material=stones)
+    cams = orbit(views)
+    run_views(benchmark, lambda: render(scene, cams, compile=compile_), views, threads, compile=compile_)
+
+
+@pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
+@pytest.mark.parametrize("mode", ["none", "offset", "occlusion", "relief"])
+def test_parallax(benchmark, threads, bricks, mode, compile_):
+    """Flat bricks, 16 views at 256x256: each parallax mode (32 layers) against none."""
+    benchmark.group = "parallax-256"
+    scene = Scene(material=bricks, displace=False, parallax=Parallax(mode=mode, layers=32))
+    cams = orbit(16)
+    run_views(benchmark, lambda: render(scene, cams, compile=compile_), 16, threads, mode=mode, compile=compile_)
+
+
+@pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
+def test_grid_1000(benchmark, threads, stones, compile_):
+    """1000x1000 displaced grid (2M triangles), 4 views at 512x512."""
+    benchmark.group = "grid-1000-512"
+    scene = Scene(material=stones, grid=1000)
+    cams = orbit(4, 512)
+    run_views(benchmark, lambda: render(scene, cams, compile=compile_), 4, threads, rounds=3, compile=compile_)
+
+
+@pytest.mark.parametrize("how", ["one-call", "per-view-calls"])
+def test_batching_pays(benchmark, threads, stones, how):
+    """32 views in one call against 32 calls of one view (compare the two medians)."""
+    benchmark.group = "batching-32"
+    scene = Scene(material=stones)
+    cams = orbit(32)
+    if how == "one-call":
+        fn = lambda: render(scene, cams)  # noqa: E731
+    else:
+        views = [cams[i] for i in range(32)]
+        fn = lambda: [render(scene, c) for c in views]  # noqa: E731
+    run_views(benchmark, fn, 32, threads, rounds=3, how=how)

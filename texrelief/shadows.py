@@ -1,0 +1,159 @@
+"""Self-shadowing of the height field: hard and soft shadows of the relief (Tatarchuk 2006).
+
+A shaded point of the relief is lit by a light when the segment from the point
+toward the light stays above the height field until it leaves the top of the
+relief. :func:`shadow_factor` marches that segment through the height map in
+tangent space (T = +x, B = -z, N = +y of SCENE.md; a world vector ``l`` is
+``(l.x, -l.z, l.y)`` there, see :func:`tangent_light`):
+
+- ``l_t`` is the unit tangent-space vector from the point toward the light,
+  ``H0`` the point's world height above the base plane, ``s`` the world height
+  of ``h = 1``. At distance ``t`` (world units) along ``l_t`` the ray is at
+  height ``H0 + t l_t.z`` over ``uv + t l_t.xy / 2`` (the square is 2 world
+  units wide); it leaves the top of the relief at ``t_top = (s - H0) / l_t.z``.
+- The ray is sampled at ``t_k = (k / n) t_top``, k = 1..n, with a sample
+  count that grows as the light gets lower, ``n = round(lerp(layers / 4,
+  layers, 1 - l_t.z))`` (at least 1). The batch stays vectorised: every point
+  runs ``max(n)`` masked iterations, one height fetch each.
+- The penetration of sample k is ``p_k = (s h(uv_k) - (H0 + t_k l_t.z)) / s``
+  (in units of the relief height). Tatarchuk's soft shadow takes the largest
+  penetration weighted by the closeness of the sample,
+  ``P = max_k p_k (1 - k / n)`` over the samples under the surface, and the
+  visibility is ``clamp(1 - P / softness, 0, 1)``; ``softness = 1`` is the
+  published multiplier ``1 - P`` (Tatarchuk, "Practical parallax occlusion
+  mapping with approximate soft shadows", ShaderX5 / SIGGRAPH 2006 course;
+  the same formula as the common "parallax soft shadow multiplier"). Smaller
+  values darken the shadows; ``softness = 0`` gives hard shadows, exactly 0
+  when any sample is under the surface and 1 otherwise.
+- A light at or below the base plane's horizon (``l_t.z <= 0``) gives 0.
+
+Limitations: the light direction is taken at the point and held along the
+ray (exact for a directional light, an approximation for a nearby point
+light); the march sees only the height map, so on displaced geometry it
+shadows against the bilinear height field, not the triangle mesh (pass the
+height field's height at the point, not the mesh's, or the linearisation gap
+shows as acne); the ray wraps round the borders like the texture (repeat), so
+the relief beyond the square casts shadows into it; a feature thinner than a
+ray step can be missed (layers is the quality knob, as for the parallax
+march).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from ._checks import TexreliefError
+
+__all__ = ["shadow_factor", "tangent_light"]
+
+HeightFetch = Callable[[torch.Tensor], torch.Tensor]
+
+#: a sample counts as under the surface beyond this many ulps (of the dtype) of the height scale, so
+#: that a ray starting exactly on the surface (H0 = s h(uv)) is not shadowed by rounding
+_UNDER_ULPS = 4
+
+
+def tangent_light(kind: str, vector: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+    """Tangent-space unit vector ``(..., 3)`` from ``position (..., 3)`` toward a light.
+
+    Args:
+        kind: ``point`` (``vector`` is the light's position) or ``directional``
+            (``vector`` is the direction the light travels), as in ``Light.as_shading()``.
+        vector: ``(3,)`` or broadcastable to ``position``.
+        position: world points ``(..., 3)``.
+
+    Returns:
+        ``(l.x, -l.z, l.y)`` of the world unit vector ``l`` toward the light.
+
+    Example:
+        >>> tangent_light("point", torch.tensor([0.0, 2.0, 0.0]), torch.zeros(4, 3)).shape
+        torch.Size([4, 3])
+    """
+    vec = torch.as_tensor(vector, dtype=position.dtype, device=position.device)
+    if kind == "point":
+        d = vec - position
+    elif kind == "directional":
+        d = (-vec).expand_as(position)
+    else:
+        raise TexreliefError(f"tangent_light(): kind must be point or directional, got {kind!r}")
+    d = torch.nn.functional.normalize(d, dim=-1, eps=1e-20)
+    return torch.stack([d[..., 0], -d[..., 2], d[..., 1]], -1)
+
+
+def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torch.Tensor, height_fetch: HeightFetch,
+                  scale: float, layers: int = 32, softness: float = 1.0) -> torch.Tensor:
+    """Visibility of the light from points on the relief, in [0, 1] (1 = lit).
+
+    See the module docstring for the march and the soft-shadow formula.
+
+    Args:
+        uv: ``(N, 2)`` texture coordinates of the shaded points (uv' for the
+            parallax modes).
+        height_at_point: ``(N,)`` world height of each point above the base
+            plane; pass the height field there, ``scale * h(uv)`` (for parallax,
+            ``scale * h(uv')``), so that a point on a plateau is not shadowed by
+            the plateau itself.
+        light_t: ``(N, 3)`` tangent-space unit vector toward the light
+            (:func:`tangent_light`); normalised again here.
+        height_fetch: fetches ``h`` at ``uv (N, 2)`` -> ``(N, 1)`` in [0, 1],
+            bilinear with repeat (a :class:`~texrelief.sampling.PointSampler`).
+        scale: world height of ``h = 1`` (SCENE.md ``height_scale``).
+        layers: ray samples at grazing light (a quarter of them straight above).
+        softness: 0 for hard shadows; otherwise the weighted penetration (in
+            units of the relief height) that makes the shadow fully dark
+            (1 = Tatarchuk's multiplier).
+
+    Returns:
+        ``(N,)`` visibility in the dtype and on the device of ``uv``; hard
+        shadows are exactly 0 or 1. Soft shadows are differentiable in the
+        height map, uv, the point's height and the light direction.
+
+    Example:
+        >>> fetch = lambda p: torch.zeros(p.shape[0], 1)
+        >>> light = torch.tensor([[0.6, 0.0, 0.8]]).expand(5, 3)
+        >>> shadow_factor(torch.rand(5, 2), torch.zeros(5), light, fetch, scale=0.2)
+        tensor([1., 1., 1., 1., 1.])
+    """
+    if uv.dim() != 2 or uv.shape[1] != 2:
+        raise TexreliefError(f"shadow_factor(): expected uv (N, 2), got {tuple(uv.shape)}")
+    n = uv.shape[0]
+    if height_at_point.shape != (n,):
+        raise TexreliefError(f"shadow_factor(): expected height_at_point ({n},), got {tuple(height_at_point.shape)}")
+    if light_t.shape != (n, 3):
+        raise TexreliefError(f"shadow_factor(): expected light_t ({n}, 3), got {tuple(light_t.shape)}")
+    if isinstance(layers, bool) or not isinstance(layers, int) or layers < 1:
+        raise TexreliefError(f"shadow_factor(): layers must be an integer >= 1, got {layers!r}")
+    if not float(softness) >= 0:
+        raise TexreliefError(f"shadow_factor(): softness must be >= 0, got {softness!r}")
+    dt, dev = uv.dtype, uv.device
+    if n == 0:
+        return uv.new_zeros(0)
+    lt = torch.nn.functional.normalize(light_t.to(dt), dim=-1, eps=1e-20)
+    h0 = height_at_point.to(dt)
+    lz = lt[:, 2]
+    above = lz > 0
+    lz_safe = torch.where(above, lz, torch.ones_like(lz))
+    t_top = (scale - h0).clamp_min(0) / lz_safe                           # world distance to the top
+    with torch.no_grad():  # the sample count is an integer: piecewise constant
+        count = torch.floor(layers * (0.25 + 0.75 * (1 - lz.clamp(0, 1))) + 0.5).clamp(1, layers).to(torch.int64)
+    nf = count.to(dt)
+    step_uv = lt[:, :2] * (t_top / (2 * nf))[:, None]                     # uv step per sample
+    step_h = t_top * lz / nf                                              # ray height step per sample
+    tol = _UNDER_ULPS * torch.finfo(dt).eps * scale
+    inv_scale = 1.0 / scale if scale > 0 else 0.0
+    worst = torch.zeros(n, dtype=dt, device=dev)                          # P, the weighted penetration
+    under = torch.zeros(n, dtype=torch.bool, device=dev)
+    kmax = int(count[above].max()) if bool(above.any()) else 0
+    for k in range(1, kmax + 1):
+        live = above & (k <= count)
+        pen = scale * height_fetch(uv + k * step_uv)[:, 0] - (h0 + k * step_h)
+        hit = live & (pen > tol)
+        under = under | hit
+        weighted = pen * inv_scale * (1 - k / nf)
+        worst = torch.where(hit, torch.maximum(worst, weighted), worst)
+    if float(softness) == 0:
+        vis = (~under).to(dt)
+    else:
+        vis = (1 - worst / float(softness)).clamp(0, 1)
+    return torch.where(above, vis, torch.zeros_like(vis))
