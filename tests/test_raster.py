@@ -8,7 +8,7 @@ import torch
 from texrelief import Cameras, rasterize
 from texrelief.grid import Heightfield, triangle_corners
 from texrelief.raster import resolve
-from texrelief.render import rasterize_grid as _zbuffer_grid
+from texrelief.raster import rasterize_grid as _zbuffer_grid
 
 
 def rasterize_grid(hf, cams, **kw):

@@ -108,15 +108,12 @@ def triangle_corners(n: int, tid: torch.Tensor):
     return i[..., None] + di, j[..., None] + dj
 
 
-def block_triangles_clip(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
-    """Clip-space (x, y, w) of the triangles of quad rows ``[r0, r1)`` for each view.
+def lattice_clip(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
+    """Clip-space (x, y, w) ``(B, r1 - r0 + 1, n + 1, 3)`` of lattice rows ``r0..r1`` for each view.
 
     Args:
         hf: the grid, ``hf.y`` with M = 1 or B.
         mats: ``(B, 4, 4)`` world-to-clip matrices.
-
-    Returns:
-        ``(B, 2 (r1 - r0) n, 3, 3)``, triangle ``2 ((i - r0) n + j) + half``.
     """
     n = hf.n
     dt = hf.y.dtype
@@ -129,7 +126,16 @@ def block_triangles_clip(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int) 
     cx = rows[:, :, 0, None, None] * x[None, None, None, :]
     cz = rows[:, :, 2, None, None] * z[None, None, :, None] + rows[:, :, 3, None, None]
     clip = cx + cz + rows[:, :, 1, None, None] * y[:, None]  # (B, 3, R+1, n+1)
-    clip = clip.permute(0, 2, 3, 1)  # (B, R+1, n+1, 3)
+    return clip.permute(0, 2, 3, 1)
+
+
+def block_triangles_clip(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
+    """Clip-space (x, y, w) of the triangles of quad rows ``[r0, r1)`` for each view.
+
+    Returns:
+        ``(B, 2 (r1 - r0) n, 3, 3)``, triangle ``2 ((i - r0) n + j) + half``.
+    """
+    clip = lattice_clip(hf, mats, r0, r1)
     v00, v01, v10, v11 = clip[:, :-1, :-1], clip[:, :-1, 1:], clip[:, 1:, :-1], clip[:, 1:, 1:]
     t0 = torch.stack([v00, v01, v10], -2)
     t1 = torch.stack([v01, v11, v10], -2)

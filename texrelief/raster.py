@@ -29,6 +29,7 @@ import torch
 
 from ._compile import maybe_compiled
 from .cameras import FAR, NEAR
+from .grid import Heightfield, lattice_clip
 
 EMPTY = torch.iinfo(torch.int64).max
 #: candidate (triangle, pixel) pairs processed at once
@@ -163,12 +164,6 @@ def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_off
                    candidate_chunk: int = CANDIDATE_CHUNK) -> None:
     """Rasterize triangles into ``zbuf`` in place.
 
-    Small triangles (the common case) are tested as dense blocks of candidate
-    pixels, grouped by box size, with their per-triangle data broadcast rather
-    than gathered; larger ones enumerate exactly the pixels of their box. Both
-    evaluate the same expression for a pixel, so the result does not depend on
-    the path.
-
     Args:
         tri: ``(B, T, 3, 3)`` clip-space (x, y, w) of T triangles for each of B views.
         h, w: image size.
@@ -176,22 +171,38 @@ def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_off
         id_offset: triangle ``t`` of this call is recorded as ``id_offset + t``.
     """
     b, t = tri.shape[:2]
-    flat = tri.reshape(b * t, 3, 3)
-    e, thr, adet, r0, nr, c0, nc, cls, crossing, ok = _setup(flat, h, w)
+    k = torch.arange(b * t, device=tri.device)
+    view = k // t
+    rasterize_triangles(tri.reshape(b * t, 3, 3), view, k - view * t + id_offset, h, w, zbuf, candidate_chunk)
+
+
+def rasterize_triangles(tri: torch.Tensor, view: torch.Tensor, tid: torch.Tensor, h: int, w: int,
+                        zbuf: torch.Tensor, candidate_chunk: int = CANDIDATE_CHUNK) -> None:
+    """Rasterize ``tri (K, 3, 3)`` clip-space (x, y, w) triangles of views ``view (K,)`` into ``zbuf``.
+
+    ``tid (K,)`` is the id recorded for each. Small triangles (the common case)
+    are tested as dense blocks of candidate pixels, grouped by box size, with
+    their per-triangle data broadcast rather than gathered; larger ones
+    enumerate exactly the pixels of their box. Both evaluate the same
+    expression for a pixel, so the result does not depend on the path.
+    """
+    if tri.shape[0] == 0:
+        return
+    e, thr, adet, r0, nr, c0, nc, cls, crossing, ok = _setup(tri, h, w)
     cross = crossing.nonzero()[:, 0]
     if cross.numel():  # rare: the box of the part in front of the near plane
-        cr0, cnr, cc0, cnc = _pixel_box(*_near_clipped_box(flat[cross]), h, w)
+        cr0, cnr, cc0, cnc = _pixel_box(*_near_clipped_box(tri[cross]), h, w)
         r0[cross], nr[cross], c0[cross], nc[cross] = cr0, cnr, cc0, cnc
         cls[cross] = torch.where(ok[cross] & (cnr > 0) & (cnc > 0), _size_class(cnr, cnc),
                                  torch.full_like(cnr, _DROPPED))
     cls = cls.to(torch.uint8)  # sorting bytes is ~6x faster than int64
     counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
-    if sum(counts[:_DROPPED]) == 0:
+    kept = sum(counts[:_DROPPED])
+    if kept == 0:
         return
-    order = torch.argsort(cls, stable=True)[:sum(counts[:_DROPPED])]  # classes contiguous, dropped cut
-    view = order // t
-    td = _TriangleData(e=e[order], thr=thr[order], adet=adet[order], tid=order - view * t + id_offset,
-                       base=view * (h * w), r0=r0[order], c0=c0[order], nr=nr[order], nc=nc[order])
+    order = torch.argsort(cls, stable=True)[:kept]  # classes contiguous, dropped ones cut
+    td = _TriangleData(e=e[order], thr=thr[order], adet=adet[order], tid=tid[order], base=view[order] * (h * w),
+                       r0=r0[order], c0=c0[order], nr=nr[order], nc=nc[order])
     start = 0
     for c, cnt in enumerate(counts[:_DROPPED]):
         if cnt == 0:
@@ -298,6 +309,80 @@ def _rasterize_large(td: _TriangleData, h: int, w: int, zbuf: torch.Tensor, cand
         key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | td.tid[k]
         key = torch.where(inside, key, torch.full_like(key, EMPTY))
         zbuf.scatter_reduce_(0, td.base[k] + rows * w + cols, key, reduce="amin")
+
+
+#: triangle-views projected at once by :func:`rasterize_grid`
+TRIANGLES_PER_BLOCK = 1 << 20
+
+
+def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK,
+                   zbuf: torch.Tensor | None = None) -> torch.Tensor:
+    """Z-buffer ``(B * H * W,)`` int64 of the grid for every camera.
+
+    The grid is streamed in blocks of quad rows, so memory is bounded by the
+    block and the image, whatever the grid size. Each lattice vertex is
+    projected once per view; a triangle whose box holds no pixel centre (most of
+    them on a fine grid) is culled from its corners' projections before any
+    per-triangle set-up.
+    """
+    b, h, w = len(cameras), cameras.height, cameras.width
+    mats = cameras.full_matrix().to(hf.y.dtype)
+    if zbuf is None:
+        zbuf = new_zbuffer(b, h, w, hf.y.device)
+    n = hf.n
+    rows = max(1, triangles_per_block // max(1, 2 * n * b))
+    for r0 in range(0, n, rows):
+        r1 = min(n, r0 + rows)
+        clip = lattice_clip(hf, mats, r0, r1)  # (B, R+1, n+1, 3)
+        keep = _grid_keep(clip, h, w)  # (B, R, n, 2)
+        idx = keep.view(-1).nonzero()[:, 0]
+        if idx.numel() == 0:
+            continue
+        half = idx % 2
+        q = idx // 2
+        j = q % n
+        rest = q // n
+        i = rest % (r1 - r0)
+        view = rest // (r1 - r0)
+        cf = clip.reshape(-1, 3)
+        base = (view * (r1 - r0 + 1) + i) * (n + 1) + j  # v00 of the quad in the block's lattice
+        v00, v01, v10, v11 = cf[base], cf[base + 1], cf[base + n + 1], cf[base + n + 2]
+        h1 = (half == 1)[:, None]
+        tri = torch.stack([torch.where(h1, v01, v00), torch.where(h1, v11, v01), v10], 1)
+        tid = 2 * ((i + r0) * n + j) + half
+        rasterize_triangles(tri, view, tid, h, w, zbuf)
+    return zbuf
+
+
+@maybe_compiled
+def _grid_keep(clip: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """``(B, R, n, 2)`` bool: the triangle may cover a pixel centre (its box holds one, or it
+    crosses the near plane and is left to the exact test)."""
+    x, y, ww = clip.unbind(-1)
+    front = ww >= NEAR
+    ws = torch.where(front, ww, torch.ones_like(ww))
+    cx = (x / ws + 1) * (w / 2) - 0.5  # continuous column of the projected vertex
+    ry = (1 - y / ws) * (h / 2) - 0.5  # continuous row
+    eps = 1e-3
+    keeps = []
+    corners = (((slice(None, -1), slice(None, -1)), (slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1))),
+               ((slice(None, -1), slice(1, None)), (slice(1, None), slice(1, None)), (slice(1, None), slice(None, -1))))
+    for tri in corners:
+        cs = [cx[:, a, b_] for a, b_ in tri]
+        rs = [ry[:, a, b_] for a, b_ in tri]
+        fs = [front[:, a, b_] for a, b_ in tri]
+        cmin = torch.minimum(torch.minimum(cs[0], cs[1]), cs[2])
+        cmax = torch.maximum(torch.maximum(cs[0], cs[1]), cs[2])
+        rmin = torch.minimum(torch.minimum(rs[0], rs[1]), rs[2])
+        rmax = torch.maximum(torch.maximum(rs[0], rs[1]), rs[2])
+        c0 = torch.ceil(cmin - eps).clamp(min=0)
+        c1 = torch.floor(cmax + eps).clamp(max=w - 1)
+        r0 = torch.ceil(rmin - eps).clamp(min=0)
+        r1 = torch.floor(rmax + eps).clamp(max=h - 1)
+        all_front = fs[0] & fs[1] & fs[2]
+        any_front = fs[0] | fs[1] | fs[2]
+        keeps.append(torch.where(all_front, (c1 >= c0) & (r1 >= r0), any_front))
+    return torch.stack(keeps, -1)
 
 
 def resolve(zbuf: torch.Tensor, b: int, h: int, w: int):

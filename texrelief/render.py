@@ -14,17 +14,15 @@ from ._checks import TexreliefError
 from ._compile import compiling
 from .cameras import Cameras
 from .gbuffer import GBuffer, Surface, grid_surface
-from .grid import Heightfield, block_triangles_clip, make_heightfield, vertex_normals
+from .grid import Heightfield, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
-from .raster import new_zbuffer, rasterize_clip
+from .raster import rasterize_grid
 from .sampling import PaddedMap, PointSampler, prepare
 from .scene import Scene
 from .shading import decode_normal, phong, shading_normal
 
 #: pixels (views x H x W) shaded at once when ``batch_size`` is not given
 PIXELS_PER_CHUNK = 1 << 20
-#: triangle-views projected at once by the rasterizer
-TRIANGLES_PER_BLOCK = 1 << 19
 
 
 @dataclass(frozen=True)
@@ -106,26 +104,6 @@ def _take(pm: PaddedMap, sl: slice) -> PaddedMap:
     if pm.data.shape[0] == 1:
         return pm
     return PaddedMap(pm.data[sl], pm.h, pm.w)
-
-
-def rasterize_grid(hf: Heightfield, cameras: Cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK,
-                   zbuf: torch.Tensor | None = None) -> torch.Tensor:
-    """Z-buffer ``(B * H * W,)`` int64 of the grid for every camera (see :mod:`texrelief.raster`).
-
-    The grid is streamed in blocks of quad rows, so memory is bounded by the
-    block and the image, whatever the grid size.
-    """
-    b, h, w = len(cameras), cameras.height, cameras.width
-    mats = cameras.full_matrix().to(hf.y.dtype)
-    if zbuf is None:
-        zbuf = new_zbuffer(b, h, w, hf.y.device)
-    n = hf.n
-    rows = max(1, triangles_per_block // max(1, 2 * n * b))
-    for r0 in range(0, n, rows):
-        r1 = min(n, r0 + rows)
-        tri = block_triangles_clip(hf, mats, r0, r1)
-        rasterize_clip(tri, h, w, zbuf, id_offset=2 * r0 * n)
-    return zbuf
 
 
 def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: int | None = None,
