@@ -34,7 +34,7 @@ DEFAULT_SCENE = {
 def default_scene_dict(views: int = 8, size: int = 256) -> dict:
     """The built-in default scene: stones, displacement + normal map + AO, an orbit of ``views``."""
     from .cameras import Cameras
-    cams = Cameras.orbit(views, elevation=40.0, distance=2.8, azimuth0=20.0, width=size, height=size)
+    cams = Cameras.orbit(views, elevation=40.0, distance=3.2, azimuth0=20.0, width=size, height=size)
     d = json.loads(json.dumps(DEFAULT_SCENE))
     d["cameras"] = [{k: [round(x, 6) for x in v] if isinstance(v, list) else round(v, 6)
                      for k, v in cams.to_dict(i).items()} for i in range(views)]
