@@ -43,6 +43,9 @@ class Cameras:
     fov_y: torch.Tensor
     width: int = 256
     height: int = 256
+    #: where each pixel is sampled, in pixels from its centre (x right, y down); (0, 0) per SCENE.md.
+    #: Anti-aliasing renders several offsets and averages them.
+    pixel_offset: tuple = (0.0, 0.0)
 
     def __post_init__(self):
         for n in ("eye", "target", "up"):
@@ -163,7 +166,8 @@ class Cameras:
     def __getitem__(self, idx) -> "Cameras":
         if isinstance(idx, int):
             idx = slice(idx, idx + 1) if idx != -1 else slice(-1, None)
-        return Cameras(self.eye[idx], self.target[idx], self.up[idx], self.fov_y[idx], self.width, self.height)
+        return Cameras(self.eye[idx], self.target[idx], self.up[idx], self.fov_y[idx], self.width, self.height,
+                       self.pixel_offset)
 
     @property
     def device(self) -> torch.device:
@@ -175,10 +179,14 @@ class Cameras:
 
     def to(self, device=None, dtype=None) -> "Cameras":
         return Cameras(*(getattr(self, n).to(device=device, dtype=dtype) for n in ("eye", "target", "up", "fov_y")),
-                       self.width, self.height)
+                       self.width, self.height, self.pixel_offset)
 
     def with_size(self, width: int, height: int) -> "Cameras":
-        return Cameras(self.eye, self.target, self.up, self.fov_y, width, height)
+        return Cameras(self.eye, self.target, self.up, self.fov_y, width, height, self.pixel_offset)
+
+    def with_pixel_offset(self, dx: float, dy: float) -> "Cameras":
+        """The same views sampling each pixel at ``(dx, dy)`` pixels from its centre."""
+        return Cameras(self.eye, self.target, self.up, self.fov_y, self.width, self.height, (float(dx), float(dy)))
 
     # ------------------------------------------------------------------ matrices
     def basis(self):
@@ -208,6 +216,10 @@ class Cameras:
         m[:, 2, 2] = (FAR + NEAR) / (NEAR - FAR)
         m[:, 2, 3] = 2 * FAR * NEAR / (NEAR - FAR)
         m[:, 3, 2] = -1
+        dx, dy = self.pixel_offset
+        if dx or dy:  # shift the image so that pixel centres sample (c + 0.5 + dx, r + 0.5 + dy)
+            m[:, 0, 2] += 2 * dx / self.width
+            m[:, 1, 2] -= 2 * dy / self.height
         return m
 
     def full_matrix(self) -> torch.Tensor:

@@ -51,19 +51,6 @@ __all__ = ["DEFAULT_SPEC", "RenderDataset", "RenderIterableDataset", "SamplePara
            "decode_sample", "default_spec", "draw", "encode_sample", "load_spec", "render_samples", "sample_key",
            "sample_seed", "spec_from_dict", "spec_to_dict"]
 
-#: the built-in spec of ``texrelief generate`` with no SPEC file: both presets, orbit views, random lights
-DEFAULT_SPEC = {
-    "seed": 0,
-    "materials": [{"preset": "stones"}, {"preset": "bricks"}],
-    "grid": 100,
-    "height_scale": [0.1, 0.3],
-    "normal": "map",
-    "ao": True,
-    "parallax": {"mode": "none", "layers": 32, "discard": True},
-    "camera": {"azimuth": [0, 360], "elevation": [25, 75], "distance": [2.2, 3.5], "fov_y": [35, 55], "jitter": 0.2},
-    "light": {"azimuth": [0, 360], "elevation": [20, 90], "distance": [1.5, 4.0], "color": [[0.7, 0.7, 0.7], [1, 1, 1]]},
-    "image": {"width": 256, "height": 256, "background": [0, 0, 0]},
-}
 SPEC_KEYS = ("seed", "materials", "grid", "height_scale", "normal", "ao", "parallax", "camera", "light", "phong",
              "image")
 MAP_KEYS = ("albedo", "height", "normal", "ao")
@@ -105,7 +92,10 @@ class LightRanges:
 @dataclass(frozen=True)
 class Spec:
     """What a dataset randomises (``(low, high)`` ranges drawn uniformly, tuples of choices drawn with
-    equal chance) and what it keeps fixed. The JSON form is :data:`DEFAULT_SPEC`'s.
+    equal chance) and what it keeps fixed; its JSON form is :func:`spec_to_dict`'s.
+
+    ``Spec()`` is the built-in spec of ``texrelief generate`` (:data:`DEFAULT_SPEC`): both presets,
+    orbit views, random lights.
 
     Attributes:
         materials: material dicts (scene-file form with a ``name``; paths absolute), one drawn per sample.
@@ -118,7 +108,7 @@ class Spec:
         sizes: ``(width, height)`` image sizes to choose from.
     """
 
-    materials: tuple
+    materials: tuple = ({"name": "stones", "preset": "stones"}, {"name": "bricks", "preset": "bricks"})
     seed: int = 0
     grid: int = 100
     height_scale: tuple = (0.1, 0.3)
@@ -137,8 +127,8 @@ class Spec:
 # ----------------------------------------------------------------------------- the spec file
 
 def default_spec() -> Spec:
-    """The built-in spec (:data:`DEFAULT_SPEC`)."""
-    return spec_from_dict(DEFAULT_SPEC)
+    """The built-in spec, ``Spec()`` (:data:`DEFAULT_SPEC`)."""
+    return Spec()
 
 
 def read_json(path, what: str = "scene file") -> Any:
@@ -178,7 +168,7 @@ def load_spec(path) -> Spec:
 
 
 def spec_from_dict(d: Any, base_dir=None) -> Spec:
-    """Validate a spec dict (every key optional, defaults those of :data:`DEFAULT_SPEC`) -> :class:`Spec`.
+    """Validate a spec dict (every key optional, the defaults those of :class:`Spec`) -> :class:`Spec`.
 
     A range is a number (fixed) or ``[low, high]``; a choice is a value or a list of values.
 
@@ -189,14 +179,14 @@ def spec_from_dict(d: Any, base_dir=None) -> Spec:
     """
     check_keys(d, "", SPEC_KEYS)
     base_dir = base_dir or os.getcwd()
-    dd = lambda key: d.get(key, DEFAULT_SPEC.get(key, {}))  # noqa: E731
-    seed = check_int(dd("seed"), "seed", lo=0, hi=(1 << 63) - 1)
-    mats = dd("materials")
+    D = Spec()  # the defaults
+    seed = check_int(d.get("seed", D.seed), "seed", lo=0, hi=(1 << 63) - 1)
+    mats = d.get("materials", list(D.materials))
     if not isinstance(mats, list) or not mats:
         raise SceneError(f"materials: expected a non-empty list of materials, got {mats!r}")
     materials = tuple(m for i, x in enumerate(mats) for m in _materials(x, f"materials[{i}]", base_dir))
-    p = check_keys(dd("parallax"), "parallax", ("mode", "layers", "discard"))
-    im = check_keys(dd("image"), "image", ("width", "height", "sizes", "background"))
+    p = check_keys(d.get("parallax", {}), "parallax", ("mode", "layers", "discard"))
+    im = check_keys(d.get("image", {}), "image", ("width", "height", "sizes", "background"))
     # the fixed settings are those of a scene file: let the scene reader check them
     fixed = {k: d[k] for k in ("grid", "ao", "phong") if k in d}
     fixed["parallax"] = {k: p[k] for k in ("layers", "discard") if k in p}
@@ -209,24 +199,24 @@ def spec_from_dict(d: Any, base_dir=None) -> Spec:
             raise SceneError(f"image.sizes: expected a non-empty list of [width, height], got {im['sizes']!r}")
         sizes = tuple(_size(s, f"image.sizes[{i}]") for i, s in enumerate(im["sizes"]))
     else:
-        sizes = (_size([im.get("width", 256), im.get("height", 256)], "image"),)
-    c = check_keys(dd("camera"), "camera", ("azimuth", "elevation", "distance", "fov_y", "jitter"))
-    cd = DEFAULT_SPEC["camera"]
-    camera = CameraRanges(azimuth=_span(c.get("azimuth", cd["azimuth"]), "camera.azimuth"),
-                          elevation=_span(c.get("elevation", cd["elevation"]), "camera.elevation", -90, 90),
-                          distance=_span(c.get("distance", cd["distance"]), "camera.distance", 0, lo_open=True),
-                          fov_y=_span(c.get("fov_y", cd["fov_y"]), "camera.fov_y", 0, 180, True, True),
-                          jitter=check_range(c.get("jitter", cd["jitter"]), "camera.jitter", 0))
-    lt = check_keys(dd("light"), "light", ("azimuth", "elevation", "distance", "color"))
-    ld = DEFAULT_SPEC["light"]
-    light = LightRanges(azimuth=_span(lt.get("azimuth", ld["azimuth"]), "light.azimuth"),
-                        elevation=_span(lt.get("elevation", ld["elevation"]), "light.elevation", -90, 90),
-                        distance=_span(lt.get("distance", ld["distance"]), "light.distance", 0, lo_open=True),
-                        color=_color_span(lt.get("color", ld["color"]), "light.color"))
+        sizes = (_size([im.get("width", D.sizes[0][0]), im.get("height", D.sizes[0][1])], "image"),)
+    c = check_keys(d.get("camera", {}), "camera", ("azimuth", "elevation", "distance", "fov_y", "jitter"))
+    dc = D.camera
+    camera = CameraRanges(azimuth=_span(c.get("azimuth", dc.azimuth), "camera.azimuth"),
+                          elevation=_span(c.get("elevation", dc.elevation), "camera.elevation", -90, 90),
+                          distance=_span(c.get("distance", dc.distance), "camera.distance", 0, lo_open=True),
+                          fov_y=_span(c.get("fov_y", dc.fov_y), "camera.fov_y", 0, 180, True, True),
+                          jitter=check_range(c.get("jitter", dc.jitter), "camera.jitter", 0))
+    lt = check_keys(d.get("light", {}), "light", ("azimuth", "elevation", "distance", "color"))
+    dl = D.light
+    light = LightRanges(azimuth=_span(lt.get("azimuth", dl.azimuth), "light.azimuth"),
+                        elevation=_span(lt.get("elevation", dl.elevation), "light.elevation", -90, 90),
+                        distance=_span(lt.get("distance", dl.distance), "light.distance", 0, lo_open=True),
+                        color=_color_span(lt.get("color", [list(x) for x in dl.color]), "light.color"))
     return Spec(materials=materials, seed=seed, grid=base.grid,
-                height_scale=_span(dd("height_scale"), "height_scale", 0),
-                normal=_choices(dd("normal"), "normal", NORMAL_MODES), ao=base.ao,
-                parallax=_choices(p.get("mode", "none"), "parallax.mode", PARALLAX_MODES),
+                height_scale=_span(d.get("height_scale", D.height_scale), "height_scale", 0),
+                normal=_choices(d.get("normal", list(D.normal)), "normal", NORMAL_MODES), ao=base.ao,
+                parallax=_choices(p.get("mode", list(D.parallax)), "parallax.mode", PARALLAX_MODES),
                 layers=base.parallax.layers, discard=base.parallax.discard, camera=camera, light=light,
                 phong=base.phong, sizes=sizes, background=base.background)
 
@@ -243,6 +233,10 @@ def spec_to_dict(spec: Spec) -> dict:
                       "color": [list(lt.color[0]), list(lt.color[1])]},
             "phong": {"ka": ph.ka, "kd": ph.kd, "ks": ph.ks, "shininess": ph.shininess, "model": ph.model},
             "image": {"sizes": [list(s) for s in spec.sizes], "background": list(spec.background)}}
+
+
+#: the built-in spec of ``texrelief generate`` with no SPEC file, in its JSON form: ``spec_to_dict(Spec())``
+DEFAULT_SPEC = spec_to_dict(Spec())
 
 
 def _span(v, where, lo=None, hi=None, lo_open=False, hi_open=False) -> tuple:

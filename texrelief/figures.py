@@ -19,6 +19,7 @@ division by v_z; 14 without vs with discard; 15 (beyond the report) ``steep``,
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -38,8 +39,11 @@ from .scene import Parallax, Scene, scene_to_dict
 
 #: parallax height scale of figures 11-15 and of the study (world units; see texrelief.study)
 PARALLAX_SCALE = 0.1
-#: the grazing view of figures 12, 13 and 15: 10 degrees above the surface, 25 degrees round
-GRAZING = dict(azimuth=25.0, elevation=10.0, distance=2.0, target=(0.0, 0.0, -0.2), fov_y=40.0)
+#: the grazing view of figures 12, 13 and 15: a camera 0.35 above the surface, about 2 units from where it
+#: looks; its rays meet the surface at 6 (far end) to 30 degrees (bottom of the image)
+GRAZING_EYE, GRAZING_TARGET, GRAZING_FOV = (0.83, 0.35, 1.6), (0.25, 0.0, 0.33), 40.0
+#: where the zoom of figure 12 looks (mortar intersections), from the same eye
+GRAZING_ZOOM_TARGET, GRAZING_ZOOM_FOV = (0.05, 0.0, -0.15), 14.0
 #: the oblique view of figures 4, 7 and 8 (the specular reflection of the light is in the frame)
 TOP_EYE = (0.0, 1.8, 1.6)
 #: the side view of figure 5
@@ -131,12 +135,6 @@ def _labelled(img: np.ndarray, label: str) -> np.ndarray:
     return np.asarray(im)
 
 
-def _grazing(size: int) -> Cameras:
-    g = GRAZING
-    return Cameras.spherical(g["azimuth"], g["elevation"], g["distance"], target=g["target"], fov_y=g["fov_y"],
-                             width=size, height=size)
-
-
 def _timed_render(scene: Scene, cams: Cameras, repeats: int = 1):
     """Render; with ``repeats`` > 1 the median time of that many renders after one warm-up."""
     times = []
@@ -157,6 +155,12 @@ def _uv_error_vs_truth(par: RenderResult, truth: RenderResult, cams: Cameras, to
     mask = truth.mask & par.mask & entry_inside(par, cams, top)
     e = uv_error_texels(par, truth, mask, texture_size)
     return float(e.mean()) if e.numel() else float("nan")
+
+
+def _view_z(result: RenderResult, cams: Cameras) -> torch.Tensor:
+    """v_z (the normal component of the unit vector to the eye) at the drawn pixels of a flat render."""
+    v = torch.nn.functional.normalize(cams.eye.to(result.position.dtype)[:, :, None, None] - result.position, dim=1)
+    return v[:, 1][result.mask]
 
 
 def _most_darkened_point(without: RenderResult, with_ao: RenderResult, margin: float = 0.2) -> tuple:
@@ -262,27 +266,36 @@ class _Maker:
         zc = self.cams(eye, tgt, fov_y=20.0)
         za = self.panel("no_ao_zoom", "without AO", "stones", zc, ao=False, **kw)
         zb = self.panel("ao_zoom", "with the AO map", "stones", zc, ao=True, **kw)
-        ao = b.result.ao
-        occl = b.result.mask & (ao < 0.5)
-        drop = (a.result.rgb - b.result.rgb).mean(1)[occl]
-        facts = {"mean_darkening_occluded": float(drop.mean()) if drop.numel() else 0.0,
-                 "occluded_fraction": float(occl.double().sum() / b.result.mask.double().sum())}
+
+        def darkening(x, y):
+            """Relative loss of brightness (1 - with / without) where ao < 0.5 and where ao >= 0.8."""
+            d = (x.result.rgb - y.result.rgb).mean(1)
+            w = x.result.rgb.mean(1).clamp(min=1e-3)
+            out = {}
+            for name, sel in (("occluded", y.result.ao < 0.5), ("open", y.result.ao >= 0.8)):
+                sel = sel & y.result.mask
+                out[name] = float((d[sel] / w[sel]).mean()) if sel.any() else 0.0
+                out[name + "_fraction"] = float(sel.double().sum() / y.result.mask.double().sum())
+            return out
+
+        facts, zfacts = darkening(a, b), darkening(za, zb)
         cap8 = ("Without (left) and with (middle) the AO map, on the displaced, normal-mapped stones; right, their "
-                "difference x5. The AO map only scales the ambient term (I_a = K_a ao), so the gaps under and "
-                "between the stones get darker (by "
-                f"{255 * facts['mean_darkening_occluded']:.1f}/255 on average where ao < 0.5, "
-                f"{100 * facts['occluded_fraction']:.0f}% of the pixels; at most K_a = 0.2 of the albedo) and nothing "
-                "changes where ao = 1.")
+                "difference x5. The AO map only scales the ambient term (I_a = K_a ao), so a pixel loses exactly "
+                "K_a (1 - ao) of its albedo, nothing where ao = 1. The gaps under and between the stones (ao < 0.5, "
+                f"{100 * facts['occluded_fraction']:.0f}% of the pixels) lose {100 * facts['occluded']:.0f}% of "
+                f"their brightness on average, the open stone tops (ao >= 0.8) {100 * facts['open']:.0f}%; the "
+                "preset's AO is a little below 1 on most stone tops too, so the whole view darkens slightly.")
         cap9 = ("Zoom on the area of Fig. 8 that the AO map darkens most, without (left) and with (middle) AO, "
-                "and their difference x5 (right): the hollows between the stones, fairly light without AO, get "
-                "darker with it, the stone tops do not change (report Fig. 9).")
+                "and their difference x5 (right): the shaded sides of the stones and the hollows between them, "
+                f"fairly light without AO, get darker with it ({100 * zfacts['occluded']:.0f}% darker where "
+                f"ao < 0.5, {100 * zfacts['open']:.0f}% where ao >= 0.8), as in the report's Fig. 9.")
 
         def diff(x, y):
             return ("difference x5", np.clip(5 * (_rgb(x.result) - _rgb(y.result)), 0, 1))
         return [Figure("fig08_ambient_occlusion", "8", "Without vs with the AO map", cap8, [a, b], cols=3,
                        facts=facts, extras=[diff(a, b)]),
                 Figure("fig09_ambient_occlusion_zoom", "9", "AO, zoom on a dark area", cap9, [za, zb], cols=3,
-                       extras=[diff(za, zb)])]
+                       facts=zfacts, extras=[diff(za, zb)])]
 
     # -- report Fig. 11
     def fig11(self) -> Figure:
@@ -298,16 +311,14 @@ class _Maker:
 
     # -- report Fig. 12, 13 and beyond
     def grazing(self) -> list:
-        c = _grazing(self.size)
+        c = self.cams(GRAZING_EYE, GRAZING_TARGET, fov_y=GRAZING_FOV)
         kw = dict(grid=100, height_scale=PARALLAX_SCALE, displace=False, normal="map", ao=False)
         lim = self.panel("offset_limited", "without the division by v_z", "bricks", c,
                          parallax=Parallax("offset_limited", discard=False), **kw)
         off = self.panel("offset", "with the division by v_z (eq. 7)", "bricks", c,
                          parallax=Parallax("offset", discard=False), **kw)
         # a zoom on mortar intersections of the same view
-        g = GRAZING
-        zoom = Cameras.spherical(g["azimuth"], g["elevation"], g["distance"], target=(0.25, 0.0, 0.3), fov_y=14.0,
-                                 width=self.size, height=self.size, device=self.device)
+        zoom = self.cams(GRAZING_EYE, GRAZING_ZOOM_TARGET, fov_y=GRAZING_ZOOM_FOV)
         limz = self.panel("offset_limited_zoom", "zoom on intersections", "bricks", zoom,
                           parallax=Parallax("offset_limited", discard=False), **kw)
         march = [self.panel(m, m, "bricks", c, parallax=Parallax(m, discard=False), **kw)
@@ -317,20 +328,27 @@ class _Maker:
         top = PARALLAX_SCALE * float(self.material("bricks").height.max())
         tex = self.texels("bricks")
         err = {p.key: _uv_error_vs_truth(p.result, truth.result, c, top, tex) for p in [lim, off] + march}
+        vz = _view_z(off.result, c)
+        gain = (1.0 / float(vz.max()), 1.0 / float(vz.min())) if vz.numel() else (1.0, 1.0)
         f12 = Figure("fig12_grazing_leaks", "12", "Simple parallax at a grazing angle",
-                     f"Simple parallax (without the division, as the report started) seen 10 degrees above the "
-                     f"surface. The relief is still suggested, but at the intersections of the mortar joints the "
+                     f"Simple parallax (without the division, as the report started) seen from a low camera, "
+                     f"{GRAZING_EYE[1]:g} above the surface: its view rays meet the surface at "
+                     f"{math.degrees(math.asin(1 / gain[1])):.0f} (far end) to "
+                     f"{math.degrees(math.asin(1 / gain[0])):.0f} degrees (bottom). The relief is still suggested, but at the intersections of the mortar joints the "
                      f"texture \"leaks\" (right, zoom): joints break and smear along the view direction. A smaller "
                      f"scale reduces it, as the report says; the mean uv error against the true geometry is "
-                     f"{err['offset_limited']:.0f} texels here.", [lim, limz], cols=2, facts={"uv_error": err})
+                     f"{err['offset_limited']:.0f} texels here.", [copy.copy(lim), limz], cols=2,
+                     facts={"uv_error": err})
         f13 = Figure("fig13_vz_division", "13", "Without vs with the division by v_z",
-                     f"The same grazing view without (left) and with (right) the division by v_z. As the report "
-                     f"found, the leaks get much worse with the division: the shifts grow as 1/v_z (5.7x at 10 "
-                     f"degrees) while the height is still read at the unshifted uv, so wherever that height is "
-                     f"wrong (near every joint) the lookup jumps far away. Yet against the true geometry the "
-                     f"division is the more accurate of the two on average: mean uv error "
-                     f"{err['offset']:.0f} texels with it, {err['offset_limited']:.0f} without (see the study "
-                     f"below).", [lim, off], cols=2, facts={"uv_error": err})
+                     "The same grazing view without (left) and with (right) the division by v_z. As the report "
+                     "found, the leaks get much worse with the division: the shifts grow as 1/v_z (from "
+                     f"{gain[0]:.1f}x at the bottom of this view to {gain[1]:.1f}x at the far end) while the "
+                     "height is still read at the "
+                     "unshifted uv, so wherever that height is wrong (near every joint) the lookup jumps far "
+                     "away. Yet against the true geometry the division is the more accurate of the two on "
+                     f"average: mean uv error {err['offset']:.0f} texels with it, {err['offset_limited']:.0f} "
+                     "without (see the study below).", [copy.copy(lim), copy.copy(off)], cols=2,
+                     facts={"uv_error": err, "vz_gain": gain})
         f15 = Figure("fig15_marching_vs_truth", "15", "Beyond the report: ray marching vs the true geometry",
                      f"The same grazing view with the ray-marching modes ({march[0].scene.parallax.layers} layers) "
                      f"and the true displaced geometry (grid {self.fine_grid}, same maps and shading). Mean uv "
@@ -390,7 +408,9 @@ def _study_text(st) -> str:
             f"{v('uv_median', pre, 'offset', e10):.0f}, and the error jumps by "
             f"{v('uv_jump', pre, 'offset', e10):.1f} texels on average from one pixel to the next, against "
             f"{v('uv_jump', pre, 'offset_limited', e10):.1f} without the division (larger with it in {len(rough)} "
-            f"of the {n_all} cases). Those jumps are the leaks the report saw.")
+            f"of the {n_all} cases, by far below 45°). Those jumps are the leaks the report saw. PSNR hardly "
+            f"separates the two: a few pixels that land on mortar instead of brick, or the reverse, dominate "
+            f"its mean squared error.")
         lines.append(
             "Why: eq. 7 reads the height at the *unshifted* uv, the point where the ray meets the base plane, not "
             "where it meets the relief. On a plateau that is the right height and the division gives the exact "
@@ -398,21 +418,24 @@ def _study_text(st) -> str:
             "place, and the error of the shift is s Δh / (2 tan e) in uv: it grows as 1/v_z, and it switches on and "
             "off from pixel to pixel as the unshifted uv crosses the step. Without the division the shift is "
             "bounded by s h / 2 whatever the angle (the \"offset limiting\" of Welsh 2004): every pixel is shifted "
-            "too little, by a smoothly varying amount, so the texture looks flatter but stays in one piece. The "
-            "report's algorithm was therefore correct (texrelief's eq. 7 shows the same leaks) and so was the "
-            "theory; what the report expected of the division, fewer artefacts, is what offset limiting is for, "
-            "and the division removes it. Neither variant converges at grazing angles: both errors grow as "
-            "1 / tan e.")
-    if {"relief", "offset"} <= has:
+            "too little, by a smoothly varying amount, so the texture looks flatter but stays in one piece. So "
+            "neither the report's algorithm nor the theory needs to be at fault: a correct eq. 7 (texrelief's) "
+            "leaks in the same way, and what the report expected of the division, fewer artefacts, is what offset "
+            "limiting is for, and what the division gives up. Neither variant is usable at grazing angles: both "
+            "errors grow roughly as 1 / tan e as the view gets lower.")
+    if {"relief", "steep", "occlusion"} <= has:
+        step = st.texture_size * st.height_scale / st.layers / (2 * math.tan(math.radians(e10)))
+        step_low = st.texture_size * st.height_scale / st.layers / (2 * math.tan(math.radians(low)))
         lines.append(
             f"Ray marching fixes it: `steep`, `occlusion` and `relief` follow the view ray through the height "
             f"field until it goes below the surface, so they read the height where the ray really is. At "
-            f"{e10:g}° on {pre} the mean uv error is {v('uv_mean', pre, 'steep', e10):.1f} (steep, limited by its "
-            f"layer spacing), {v('uv_mean', pre, 'occlusion', e10):.2f} (occlusion) and "
-            f"{v('uv_mean', pre, 'relief', e10):.2f} texels (relief), for a PSNR of "
-            f"{v('psnr', pre, 'relief', e10):.1f} dB with relief; at {low:g}° relief is still at "
-            f"{v('uv_mean', pre, 'relief', low):.1f} texels, where its {st.layers} layers start to miss thin "
-            f"features.")
+            f"{e10:g}° on {pre} the mean uv error is {v('uv_mean', pre, 'steep', e10):.1f} (steep: one of its "
+            f"{st.layers} layers is {step:.1f} texels of shift there), {v('uv_mean', pre, 'occlusion', e10):.2f} "
+            f"(occlusion) and {v('uv_mean', pre, 'relief', e10):.2f} texels (relief), for a PSNR of "
+            f"{v('psnr', pre, 'relief', e10):.1f} dB with relief against {v('psnr', pre, 'offset', e10):.1f} dB "
+            f"with offset. At {low:g}° relief is at {v('uv_mean', pre, 'relief', low):.1f} texels on average "
+            f"(median {v('uv_median', pre, 'relief', low):.2f}): a layer is {step_low:.0f} texels there, and a few "
+            f"rays step over a thin feature.")
     if 90.0 in st.elevations:
         worst = max(v("uv_mean", p, m, 90.0) for p in st.presets for m in st.modes)
         lines.append(f"Seen from above (90°) every mode agrees with the truth: the largest mean uv error is "
@@ -556,8 +579,8 @@ def make_figures(out_dir, size: int = 384, fine_grid: int = 1000, texture_size: 
 
 
 def write_docs_copies(fs: FigureSet, docs_dir, max_width: int = 800, colors: int = 256) -> list:
-    """Small copies of the figures and the plot for the README: at most ``max_width`` wide,
-    palette PNGs of ``colors`` colours. Returns the paths written."""
+    """Small copies of the figures and the plot for the README: figures at most ``max_width`` wide,
+    all as palette PNGs of ``colors`` colours. Returns the paths written."""
     from PIL import Image
     os.makedirs(docs_dir, exist_ok=True)
     names = [f.file for f in fs.figures] + (["parallax_error.png"] if fs.study is not None else [])
@@ -565,7 +588,7 @@ def write_docs_copies(fs: FigureSet, docs_dir, max_width: int = 800, colors: int
     for n in names:
         with Image.open(os.path.join(fs.out_dir, n)) as im:
             im = im.convert("RGB")
-            if im.width > max_width:
+            if im.width > max_width and n != "parallax_error.png":  # the plot keeps its size (line art)
                 im = im.resize((max_width, max(1, round(im.height * max_width / im.width))), Image.LANCZOS)
             im = im.quantize(colors=colors, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
             p = os.path.join(docs_dir, n)
@@ -589,6 +612,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--size", type=int, default=384, metavar="N", help="panel side in pixels (default 384)")
     p.add_argument("--grid", type=int, default=1000, metavar="N",
                    help="fine grid of Fig. 5 and of the true geometry (default 1000)")
+    p.add_argument("--texture-size", type=int, default=None, metavar="N",
+                   help="side of the preset maps in texels (default 512; the study's uv errors are in these texels)")
     p.add_argument("--no-study", action="store_true", help="skip the parallax error study")
     p.add_argument("--study-size", type=int, default=256, metavar="N",
                    help="image width of the study's views (default 256)")
@@ -603,17 +628,19 @@ def add_cli(subparsers) -> None:
 
 def _cli(args) -> int:
     from .cli import _device
-    if args.threads is not None:
-        if args.threads < 1:
-            raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
-        torch.set_num_threads(args.threads)
+    if args.threads is not None and args.threads < 1:
+        raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
     if not 16 <= args.size <= 4096:
         raise TexreliefError(f"--size: expected a panel size in [16, 4096] pixels, got {args.size}")
     if args.grid < 100:
         raise TexreliefError(f"--grid: expected at least 100 quads per side, got {args.grid}")
+    if args.texture_size is not None and not 8 <= args.texture_size <= 8192:
+        raise TexreliefError(f"--texture-size: expected a map size in [8, 8192] texels, got {args.texture_size}")
     if args.study_size < 8:
         raise TexreliefError(f"--study-size: expected at least 8 pixels, got {args.study_size}")
     opts = {"size": args.study_size, "grid": args.grid}
+    if args.texture_size is not None:
+        opts["texture_size"] = args.texture_size
     if args.elevations:
         try:
             opts["elevations"] = [float(x) for x in args.elevations.split(",") if x.strip()]
@@ -622,7 +649,10 @@ def _cli(args) -> int:
         if not opts["elevations"] or not all(0 < e <= 90 for e in opts["elevations"]):
             raise TexreliefError(f"--elevations: expected elevations in (0, 90] degrees, got {args.elevations!r}")
     device = _device(args.device)
-    fs = make_figures(args.out, size=args.size, fine_grid=args.grid, study=not args.no_study, study_options=opts,
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    fs = make_figures(args.out, size=args.size, fine_grid=args.grid, texture_size=args.texture_size,
+                      study=not args.no_study, study_options=opts,
                       device=device, progress=not args.quiet, docs_dir=args.docs)
     print(f"wrote {len(fs.figures)} figures{' and the parallax study' if fs.study is not None else ''} to "
           f"{args.out} in {fs.seconds:.0f} s (see {os.path.join(args.out, 'index.md')})")

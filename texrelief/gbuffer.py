@@ -107,22 +107,24 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     right, up, back = cams.basis()
     ty = torch.tan(torch.deg2rad(cams.fov_y) / 2)
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
+    dx, dy = cams.pixel_offset
     tid, t, pos, uv, bary, nrm = _surface(index, key, view, cams.eye, right, up, back, ty, hf.y.reshape(-1), vn,
-                                          hf.n, hf.y.shape[0] > 1, h, w)
+                                          hf.n, hf.y.shape[0] > 1, h, w, float(dx), float(dy))
     return Surface(index=index, view=view, counts=counts, tri_id=tid, depth=t, position=pos, uv=uv, normal=nrm,
                    bary=bary, shape=(b, h, w))
 
 
 @maybe_compiled
-def _surface(index, key, view, eye, right, up, back, ty, yf, vn, n: int, per_view: bool, h: int, w: int):
+def _surface(index, key, view, eye, right, up, back, ty, yf, vn, n: int, per_view: bool, h: int, w: int,
+             dx: float = 0.0, dy: float = 0.0):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring)."""
     dt = yf.dtype
     tid = key & 0xFFFFFFFF
     rc = index - view * (h * w)
     r = rc // w
     c = rc - r * w
-    xn = (c.to(dt) + 0.5) * (2.0 / w) - 1
-    yn = 1 - (r.to(dt) + 0.5) * (2.0 / h)
+    xn = (c.to(dt) + (0.5 + dx)) * (2.0 / w) - 1
+    yn = 1 - (r.to(dt) + (0.5 + dy)) * (2.0 / h)
     # pixel ray, of unit length along the view axis
     ray = -back[view] + (xn * (ty * (w / h))[view])[:, None] * right[view] + (yn * ty[view])[:, None] * up[view]
     e = eye[view]

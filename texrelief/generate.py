@@ -1,10 +1,10 @@
 """``texrelief generate``: a randomised, labelled dataset as WebDataset tar shards, resumable.
 
-``texrelief generate [SPEC.json] --out DIR --count N [--shard-size K]`` renders
+``texrelief generate [SPEC.json] --out DIR --count N [--shard-size S]`` renders
 samples ``0 .. N-1`` of a :class:`~texrelief.data.Spec` (the built-in
 :data:`~texrelief.data.DEFAULT_SPEC` without a file) into
 
-- ``DIR/shard-000000.tar``, ... : shard s holds samples ``[s K, (s + 1) K)``,
+- ``DIR/shard-000000.tar``, ... : shard s holds samples ``[s S, (s + 1) S)``,
   each as ``KEY.png`` (8-bit rgb), ``KEY.npz`` (float buffers, K, extrinsics)
   and ``KEY.json`` (every parameter), written by ``webdataset.TarWriter``;
 - ``DIR/shard-000000.json``, ... : a sidecar per complete shard (its sample
@@ -22,8 +22,10 @@ Nothing is lost: a shard is written to a hidden temporary name, flushed to
 disk, its sidecar written, and then renamed into place, so a ``shard-*.tar``
 that exists is complete. Re-running the same command after a crash, Ctrl-C or
 kill keeps the complete shards (re-checking their SHA-256), renders the others,
-and ends with exactly N samples. Everything is deterministic: the same
-arguments give the same bytes on the same software stack.
+and ends with exactly N samples. A larger ``--count`` later keeps the full
+shards and renders the rest; a folder made with another spec, seed, shard size
+or compression is refused. Everything is deterministic: the same arguments give
+the same bytes on the same software stack.
 """
 from __future__ import annotations
 
@@ -112,14 +114,14 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
     if lay.rank >= lay.world:
         raise TexreliefError(f"--shard-index: expected a value in [0, {lay.world - 1}] for --num-shards "
                              f"{lay.world}, got {lay.rank}")
+    for m in spec.materials:  # load (and check) every material once, before anything is written
+        load_material(m, device)
     out = os.path.abspath(os.fspath(out))
     if os.path.exists(out) and not os.path.isdir(out):
         raise TexreliefError(f"--out {out}: exists and is not a folder")
     os.makedirs(out, exist_ok=True)
     run = run_id(spec, lay.shard_size, compress)
     _check_folder(out, lay, run)
-    for m in spec.materials:  # load (and check) every material once before anything is written
-        load_material(m, device)
     man = _read_sidecar(os.path.join(out, MANIFEST))
     if man is not None and man.get("count") != lay.count:  # the dataset grows: its manifest is out of date
         os.remove(os.path.join(out, MANIFEST))
@@ -172,12 +174,12 @@ def _read_sidecar(path) -> dict | None:
 
 def _check_folder(out, lay: Layout, run: str) -> None:
     """Refuse a folder that holds another dataset (another spec, seed, shard size) or more shards."""
-    for p in sorted(glob.glob(os.path.join(out, "shard-*.json"))) + [os.path.join(out, MANIFEST)]:
+    for p in sorted(glob.glob(os.path.join(glob.escape(out), "shard-*.json"))) + [os.path.join(out, MANIFEST)]:
         d = _read_sidecar(p)
         if d is not None and d.get("run") != run:
             raise TexreliefError(f"--out {out}: holds a dataset made with another spec, seed, --shard-size or "
                                  f"npz compression ({os.path.basename(p)}); use another --out, or remove the folder")
-    for p in glob.glob(os.path.join(out, "shard-*.tar")):
+    for p in glob.glob(os.path.join(glob.escape(out), "shard-*.tar")):
         stem = os.path.basename(p)[len("shard-"):-len(".tar")]
         if stem.isdigit() and int(stem) >= lay.num_shards:
             raise TexreliefError(f"--out {out}: holds {os.path.basename(p)}, beyond the {lay.num_shards} shards of "
@@ -348,11 +350,11 @@ def add_cli(sub) -> None:
                     "float buffers + K + extrinsics, KEY.json parameters) and DIR/manifest.json. Re-running the "
                     "same command resumes: complete shards are kept (checksums verified), the others redone. "
                     "Process I of K (--shard-index/--num-shards, or RANK/WORLD_SIZE under torchrun) does the "
-                    "shards s with s %% K == I.")
+                    "shards s with s % K == I.")
     p.add_argument("spec", nargs="?", help="randomisation spec (JSON); omitted: the built-in default")
     p.add_argument("--out", required=True, metavar="DIR", help="dataset folder (created; resumed if it exists)")
     p.add_argument("--count", required=True, type=int, metavar="N", help="samples in the whole dataset")
-    p.add_argument("--shard-size", type=int, default=100, metavar="K", help="samples per tar shard (default 100)")
+    p.add_argument("--shard-size", type=int, default=100, metavar="S", help="samples per tar shard (default 100)")
     p.add_argument("--seed", type=int, default=None, help="replaces the spec's seed")
     p.add_argument("--shard-index", type=int, default=None, metavar="I",
                    help="this process's index (default: $RANK, else 0)")
@@ -364,7 +366,9 @@ def add_cli(sub) -> None:
                    help="views rendered at once when samples share a scene (default: 1 on the CPU)")
     p.add_argument("--uncompressed", action="store_true", help="store the .npz members without deflate (faster, "
                                                                "about 2x larger)")
-    p.add_argument("--threads", type=int, default=None, metavar="N", help="CPU threads for torch")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="CPU threads for torch (default: all cores but one, which encodes the PNG and npz members; "
+                        "on many cores, several processes with --num-shards beat one with many threads)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_generate)
 
@@ -383,10 +387,8 @@ def _generate(args) -> int:
     import torch
 
     from .cli import _device
-    if args.threads is not None:
-        if args.threads < 1:
-            raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
-        torch.set_num_threads(args.threads)
+    if args.threads is not None and args.threads < 1:
+        raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
     if args.batch is not None and args.batch < 1:
         raise TexreliefError(f"--batch: expected a positive number of views, got {args.batch}")
     rank = args.shard_index if args.shard_index is not None else _env_int("RANK") or 0
@@ -395,6 +397,10 @@ def _generate(args) -> int:
     if device == "cuda" and _env_int("LOCAL_RANK") is not None:
         device = f"cuda:{_env_int('LOCAL_RANK')}"
     device = _device(device)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    elif device.type == "cpu":  # leave a core to the PNG / deflate thread: oversubscribed, torch's threads stall
+        torch.set_num_threads(max(1, torch.get_num_threads() - 1))
     spec = load_spec(args.spec) if args.spec else default_spec()
     if args.seed is not None:
         spec = replace(spec, seed=check_int(args.seed, "--seed", lo=0, hi=(1 << 63) - 1))

@@ -39,6 +39,9 @@ class RenderResult:
         albedo: ``(B, 3, H, W)`` albedo fetched at uv; 0 where not drawn.
         ao: ``(B, H, W)`` ambient occlusion used on the ambient term (1 when AO is off); 0 where not drawn.
         gbuffer: the raw :class:`~texrelief.gbuffer.GBuffer` (before parallax), channels-last.
+        coverage: ``(B, H, W)`` fraction of the pixel's samples that are drawn (``mask`` as 0 / 1
+            with one sample per pixel; with ``samples > 1`` the float buffers are the mean over
+            the drawn samples, rgb the mean over all).
     """
 
     rgb: torch.Tensor
@@ -50,6 +53,7 @@ class RenderResult:
     albedo: torch.Tensor
     ao: torch.Tensor
     gbuffer: GBuffer | None = None
+    coverage: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.rgb.shape[0]
@@ -58,7 +62,8 @@ class RenderResult:
         """The page's ``buffers.npz`` arrays: float32, channels-last ``(B, H, W, C)``."""
         def hwc(t):
             return t.permute(0, 2, 3, 1).detach().to("cpu", torch.float32).numpy()
-        return {"rgb": hwc(self.rgb), "mask": self.mask.detach().cpu().numpy().astype("float32"),
+        mask = self.coverage if self.coverage is not None else self.mask
+        return {"rgb": hwc(self.rgb), "mask": mask.detach().to("cpu", torch.float32).numpy(),
                 "depth": self.depth.detach().to("cpu", torch.float32).numpy(), "normal": hwc(self.normal),
                 "uv": hwc(self.uv), "position": hwc(self.position)}
 
@@ -152,17 +157,54 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         parts = []
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
-            parts.append(_render_chunk(scene, prep, cameras[sl], sl, keep_gbuffer))
+            parts.append(_render_samples(scene, prep, cameras[sl], sl, keep_gbuffer))
             if progress is not None:
                 progress(sl.stop, b)
     if len(parts) == 1:
         return parts[0]
     fields = {f: torch.cat([getattr(p, f) for p in parts], 0)
-              for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao")}
+              for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao", "coverage")}
     gb = None
     if keep_gbuffer:
         gb = GBuffer(**{k: torch.cat([getattr(p.gbuffer, k) for p in parts], 0) for k in GBuffer.__dataclass_fields__})
     return RenderResult(**fields, gbuffer=gb)
+
+
+def sample_offsets(samples: int) -> list:
+    """Sample positions in a pixel, ``(dx, dy)`` from its centre: 1 centre, 2 diagonal,
+    4 the rotated grid (RGSS), n^2 a stratified n x n grid."""
+    if samples == 1:
+        return [(0.0, 0.0)]
+    if samples == 2:
+        return [(-0.25, -0.25), (0.25, 0.25)]
+    if samples == 4:
+        return [(-0.125, -0.375), (0.375, -0.125), (0.125, 0.375), (-0.375, 0.125)]
+    k = int(round(samples ** 0.5))
+    if k * k != samples:
+        raise TexreliefError(f"samples: expected 1, 2 or a perfect square, got {samples}")
+    return [((i + 0.5) / k - 0.5, (j + 0.5) / k - 0.5) for j in range(k) for i in range(k)]
+
+
+def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool) -> RenderResult:
+    """One chunk of views, box-filtering ``scene.samples`` samples per pixel."""
+    offs = sample_offsets(scene.samples)
+    if len(offs) == 1:
+        return _render_chunk(scene, prep, cams, sl, keep_gbuffer)
+    acc = None
+    for dx, dy in offs:
+        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, False)
+        m = r.mask.to(r.rgb.dtype)
+        cur = {"rgb": r.rgb, "cov": m, "depth": r.depth, "ao": r.ao,
+               **{f: getattr(r, f) for f in ("position", "normal", "uv", "albedo")}}  # zero where not drawn
+        acc = cur if acc is None else {k: acc[k] + v for k, v in cur.items()}
+    n = float(len(offs))
+    cov = acc["cov"]
+    drawn = cov.clamp(min=1)
+    normal = acc["normal"] / drawn[:, None]
+    normal = torch.where(cov[:, None] > 0, normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-30), normal)
+    return RenderResult(rgb=acc["rgb"] / n, mask=cov > 0, depth=acc["depth"] / drawn,
+                        position=acc["position"] / drawn[:, None], normal=normal, uv=acc["uv"] / drawn[:, None],
+                        albedo=acc["albedo"] / drawn[:, None], ao=acc["ao"] / drawn, coverage=cov / n)
 
 
 def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool) -> RenderResult:
@@ -246,6 +288,8 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb) -> RenderResult:
 
     mask = torch.zeros(npix, dtype=torch.bool, device=dev)
     mask[index] = True
-    return RenderResult(rgb=image(vals["rgb"], scene.background), mask=mask.view(b, h, w), depth=single(depth),
+    mask = mask.view(b, h, w)
+    return RenderResult(rgb=image(vals["rgb"], scene.background), mask=mask, depth=single(depth),
                         position=image(pos), normal=image(vals["normal"]), uv=image(vals["uv"]),
-                        albedo=image(vals["albedo"]), ao=single(vals["ao"][:, 0]), gbuffer=gb)
+                        albedo=image(vals["albedo"]), ao=single(vals["ao"][:, 0]), gbuffer=gb,
+                        coverage=mask.to(dt))

@@ -76,6 +76,7 @@ class Scene:
         lights: one or more :class:`Light` (default one point light at (0, 2, 0)).
         phong: :class:`Phong` constants.
         background: RGB where nothing is drawn.
+        samples: samples per pixel (anti-aliasing; 1 = one sample at the pixel centre, the page's).
     """
 
     material: Material = field(default_factory=Material.neutral)
@@ -88,6 +89,7 @@ class Scene:
     lights: tuple = (Light(),)
     phong: Phong = field(default_factory=Phong)
     background: tuple = (0.0, 0.0, 0.0)
+    samples: int = 1
 
     def __post_init__(self):
         check_int(self.grid, "grid", lo=1, hi=1 << 15)
@@ -113,6 +115,7 @@ class Scene:
             if lt.type == "directional" and not any(d):
                 raise SceneError(f"lights[{i}].direction: must not be zero")
         check_vec(list(self.background), "image.background")
+        check_samples(self.samples)
 
     @property
     def displaced(self) -> bool:
@@ -126,7 +129,15 @@ TOP_KEYS = ("material", "grid", "height_scale", "displace", "normal", "ao", "par
             "phong", "cameras", "image")
 MATERIAL_KEYS = ("albedo", "height", "normal", "ao", "flip_green", "preset", "size")
 CAMERA_KEYS = ("eye", "target", "up", "fov_y")
-IMAGE_KEYS = ("width", "height", "background")
+IMAGE_KEYS = ("width", "height", "background", "samples")
+
+
+def check_samples(v) -> int:
+    """``image.samples``: 1, 2 or a perfect square up to 64 (see :func:`texrelief.render.sample_offsets`)."""
+    v = check_int(v, "image.samples", lo=1, hi=64)
+    if v != 2 and int(round(v ** 0.5)) ** 2 != v:
+        raise SceneError(f"image.samples: expected 1, 2 or a perfect square (4, 9, 16, ...), got {v}")
+    return v
 
 
 def load_scene(path, device=None, dtype=torch.float32, material: Material | None = None):
@@ -203,8 +214,9 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
     width = check_int(im.get("width", 256), "image.width", lo=1, hi=1 << 15)
     height = check_int(im.get("height", 256), "image.height", lo=1, hi=1 << 15)
     background = check_vec(im.get("background", [0, 0, 0]), "image.background")
+    samples = check_samples(im.get("samples", 1))
     scene = Scene(material=material, grid=grid, height_scale=height_scale, displace=displace, normal=normal, ao=ao,
-                  parallax=parallax, lights=lights, phong=phong, background=background)
+                  parallax=parallax, lights=lights, phong=phong, background=background, samples=samples)
     cams = d.get("cameras", [{"eye": [0, 1.5, 2.0]}])
     if not isinstance(cams, list) or not cams:
         raise SceneError(f"cameras: expected a non-empty list of cameras, got {cams!r}")
@@ -302,4 +314,6 @@ def scene_to_dict(scene: Scene, cameras: Cameras, material: dict | None = None) 
         d["phong"]["model"] = scene.phong.model
     d["cameras"] = [cameras.to_dict(i) for i in range(len(cameras))]
     d["image"] = {"width": cameras.width, "height": cameras.height, "background": list(scene.background)}
+    if scene.samples != 1:
+        d["image"]["samples"] = scene.samples
     return d

@@ -63,8 +63,8 @@ STUDY_LIGHT = Light(type="directional", direction=(-0.3, -1.0, -0.4))
 CAMERA_DISTANCE = 8.0
 #: half the width of the ground strip framed horizontally (world units)
 HALF_WIDTH = 1.1
-MODE_STYLE = {"none": ("0.55", "-."), "offset": ("tab:red", "-"), "offset_limited": ("tab:orange", "--"), "steep": ("tab:green", "-"),
-              "occlusion": ("tab:blue", "-"), "relief": ("tab:purple", ":")}
+MODE_STYLE = {"none": ("0.55", "-."), "offset": ("tab:red", "-"), "offset_limited": ("tab:orange", "--"),
+              "steep": ("tab:green", "-"), "occlusion": ("tab:blue", "-"), "relief": ("tab:purple", ":")}
 
 
 def study_cameras(elevation: float, size: int = 256, height_scale: float = STUDY_HEIGHT_SCALE,
@@ -259,13 +259,12 @@ class StudyResult:
                 ax.set_xlabel("view elevation (degrees)")
                 ax.grid(True, which="major", alpha=0.3)
                 ax.set_xlim(0, 92)
-                if c == 0 and r == 0:
-                    ax.legend(fontsize=8, loc="upper right")
-                if c == 2 and r == 0:
-                    ax.legend(fontsize=8, loc="lower right")
+        handles, labels = axes[0][0].get_legend_handles_labels()
+        labels = [lb + (" (no parallax)" if lb == "none" else "") for lb in labels]
+        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=9, frameon=False)
         fig.suptitle(f"Parallax modes against the displaced geometry (grid {self.grid}, texture "
                      f"{self.texture_size}, height scale {self.height_scale}, {self.layers} layers)", fontsize=11)
-        fig.tight_layout()
+        fig.tight_layout(rect=(0, 0.05, 1, 1))
         fig.savefig(path, dpi=dpi)
         plt.close(fig)
 
