@@ -81,3 +81,22 @@ def test_stack_batches_materials_and_checks_counts():
     with pytest.raises(TexreliefError, match="expected 1 or the same count"):
         Material(albedo=torch.zeros(2, 3, 1, 1), height=torch.zeros(3, 1, 1, 1), normal=torch.zeros(1, 3, 1, 1),
                  ao=torch.ones(1, 1, 1, 1))
+
+
+def test_derive_normal_and_ao_from_the_height_map(tmp_path):
+    import json
+    from texrelief import SceneError, load_scene
+    from texrelief.maps import ao_from_height, normal_from_height
+    h = (np.random.default_rng(3).random((16, 16)) * 255).astype(np.uint8)
+    iio.imwrite(tmp_path / "h.png", h)
+    (tmp_path / "s.json").write_text(json.dumps({"material": {"height": "h.png", "derive": ["normal", "ao"]},
+                                                 "height_scale": 0.1}))
+    scene, _ = load_scene(tmp_path / "s.json")
+    m = scene.material
+    assert m.normal.shape == (1, 3, 16, 16) and m.ao.shape == (1, 1, 16, 16)
+    assert torch.allclose(m.normal, normal_from_height(m.height, 0.1))
+    assert torch.allclose(m.ao, ao_from_height(m.height, 0.1))
+    assert {"normal", "ao"} <= set(m.given)
+    (tmp_path / "b.json").write_text(json.dumps({"material": {"height": "h.png", "derive": ["albedo"]}}))
+    with pytest.raises(SceneError, match="material.derive"):
+        load_scene(tmp_path / "b.json")

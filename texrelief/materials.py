@@ -107,6 +107,26 @@ class Material:
             n = n * torch.tensor([1.0, -1.0, 1.0], device=n.device, dtype=n.dtype).view(1, 3, 1, 1)
         return torch.nn.functional.normalize(n, dim=1, eps=1e-12)
 
+    def derive(self, names=("normal", "ao"), height_scale: float = 0.2) -> "Material":
+        """Derive the maps ``names`` (``normal``, ``ao``) from the height map where not given.
+
+        Uses :func:`texrelief.maps.normal_from_height` (Sobel gradients scaled by the
+        2-unit world size and ``height_scale``) and :func:`texrelief.maps.ao_from_height`
+        (horizon-based). Maps that came from a file or preset are kept.
+        """
+        from .maps import ao_from_height, normal_from_height
+        bad = [n for n in names if n not in ("normal", "ao")]
+        if bad:
+            raise TexreliefError(f"material.derive: can derive normal and ao, not {bad[0]!r}")
+        out = {}
+        if "normal" in names and "normal" not in self.given:
+            out["normal"] = normal_from_height(self.height, height_scale, flip_green=self.flip_green)
+        if "ao" in names and "ao" not in self.given:
+            out["ao"] = ao_from_height(self.height, height_scale)
+        if not out:
+            return self
+        return replace(self, **out, given=tuple(self.given) + tuple(out))
+
     @staticmethod
     def neutral(device=None, dtype=torch.float32) -> "Material":
         """The material whose every map is neutral."""

@@ -127,7 +127,7 @@ class Scene:
 
 TOP_KEYS = ("material", "grid", "height_scale", "displace", "normal", "ao", "parallax", "light", "lights",
             "phong", "cameras", "image")
-MATERIAL_KEYS = ("albedo", "height", "normal", "ao", "flip_green", "preset", "size")
+MATERIAL_KEYS = ("albedo", "height", "normal", "ao", "flip_green", "preset", "size", "derive")
 CAMERA_KEYS = ("eye", "target", "up", "fov_y")
 IMAGE_KEYS = ("width", "height", "background", "samples")
 
@@ -184,10 +184,10 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
     """
     check_keys(d, "", TOP_KEYS)
     base_dir = base_dir or os.getcwd()
-    if material is None:
-        material = material_from_dict(d.get("material", {}), base_dir, device, dtype)
     grid = check_int(d.get("grid", 100), "grid", lo=1, hi=1 << 15)
     height_scale = check_range(d.get("height_scale", 0.2), "height_scale", 0)
+    if material is None:
+        material = material_from_dict(d.get("material", {}), base_dir, device, dtype, height_scale)
     displace = d.get("displace", None)
     if displace is not None:
         displace = check_bool(displace, "displace")
@@ -268,9 +268,16 @@ def _light(x, where, allow_type):
     return Light(type="directional", direction=dvec, color=color)
 
 
-def material_from_dict(m: Any, base_dir, device=None, dtype=torch.float32) -> Material:
-    """The ``material`` key: map paths (relative to ``base_dir``) or ``{"preset": NAME}``."""
+def material_from_dict(m: Any, base_dir, device=None, dtype=torch.float32, height_scale: float = 0.2) -> Material:
+    """The ``material`` key: map paths (relative to ``base_dir``) or ``{"preset": NAME}``;
+    ``derive`` (a list of ``normal``, ``ao``) derives those maps from the height map when not given."""
     check_keys(m, "material", MATERIAL_KEYS)
+    derive = m.get("derive", [])
+    if not isinstance(derive, list) or any(x not in ("normal", "ao") for x in derive):
+        raise SceneError(f"material.derive: expected a list of 'normal' and/or 'ao', got {derive!r}")
+    if derive:
+        rest = {k: v for k, v in m.items() if k != "derive"}
+        return material_from_dict(rest, base_dir, device, dtype, height_scale).derive(derive, height_scale)
     if "preset" in m:
         extra = [k for k in m if k not in ("preset", "size")]
         if extra:
