@@ -11,6 +11,8 @@ from texrelief.shadows import shadow_factor, tangent_light
 
 F64 = torch.float64
 SCALE = 0.2
+#: a rough relief for the statistical tests: at 0.2 the smooth maps below cast almost no shadows
+ROUGH = 0.5
 
 
 def fetcher(tex):
@@ -127,12 +129,12 @@ def test_hard_shadows_agree_with_a_dense_march(device):
     n = 600
     g = np.random.default_rng(3)
     uv = g.uniform(0, 1, (n, 2))
-    az, el = g.uniform(0, 2 * np.pi, n), np.radians(g.uniform(10, 80, n))
+    az, el = g.uniform(0, 2 * np.pi, n), np.radians(g.uniform(5, 60, n))
     lt = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
-    h0 = SCALE * bilinear_np(tex[0, 0].numpy(), uv)
+    h0 = ROUGH * bilinear_np(tex[0, 0].numpy(), uv)
     vis = shadow_factor(torch.from_numpy(uv).to(device), torch.from_numpy(h0).to(device),
-                        torch.from_numpy(lt).to(device), fetcher(tex.to(device)), SCALE, layers=32, softness=0.0)
-    ref = dense_hard_shadow(tex[0, 0].numpy(), uv, h0, lt, SCALE)
+                        torch.from_numpy(lt).to(device), fetcher(tex.to(device)), ROUGH, layers=32, softness=0.0)
+    ref = dense_hard_shadow(tex[0, 0].numpy(), uv, h0, lt, ROUGH)
     vis = vis.cpu().numpy()
     assert set(np.unique(vis)) <= {0.0, 1.0}
     assert 0.1 < ref.mean() < 0.9  # both lit and shadowed points are tested
@@ -152,12 +154,12 @@ def test_soft_shadows_lie_between_hard_and_lit_and_harden_as_softness_falls(devi
     fetch = fetcher(tex)
     g = torch.Generator().manual_seed(5)
     uv = torch.rand(300, 2, generator=g, dtype=F64).to(device)
-    h0 = SCALE * fetch(uv)[:, 0]
+    h0 = ROUGH * fetch(uv)[:, 0]
     lt = light_dir(40, 20, 300, device=device)
-    hard = shadow_factor(uv, h0, lt, fetch, SCALE, softness=0.0)
+    hard = shadow_factor(uv, h0, lt, fetch, ROUGH, softness=0.0)
     prev = torch.ones_like(hard)
     for softness in (4.0, 1.0, 0.1, 1e-3, 1e-9):
-        soft = shadow_factor(uv, h0, lt, fetch, SCALE, softness=softness)
+        soft = shadow_factor(uv, h0, lt, fetch, ROUGH, softness=softness)
         assert ((soft >= 0) & (soft <= 1)).all()
         assert (soft >= hard).all()              # a lit point is never darkened
         assert (soft <= prev + 1e-15).all()      # less softness: darker

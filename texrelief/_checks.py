@@ -24,7 +24,16 @@ class MapError(TexreliefError):
 
 
 def check_finite_number(value: Any, where: str) -> float:
-    """Return ``value`` as a float, or raise naming ``where``."""
+    """Return ``value`` as a float, or raise naming ``where``.
+
+    A one-element tensor is accepted too (so a scene constant can carry a gradient).
+    """
+    try:
+        import torch
+        if isinstance(value, torch.Tensor) and value.numel() == 1 and value.dtype.is_floating_point:
+            value = float(value.detach())
+    except ImportError:  # pragma: no cover
+        pass
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SceneError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
     v = float(value)

@@ -65,6 +65,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="compute precision")
     r.add_argument("--contact-sheet", action="store_true", help="also write contact_sheet.png for a scene file")
     r.add_argument("--threads", type=int, default=None, metavar="N", help="CPU threads for torch")
+    r.add_argument("--max-memory", default=None, metavar="SIZE",
+                   help="memory budget, e.g. 4G or 512M (default: half of the device's free memory); "
+                        "the views are split into chunks to fit, or the command says what to lower")
+    r.add_argument("--compile", action="store_true",
+                   help="run the hot stages through torch.compile (faster after a first call of 10-60 s)")
     r.set_defaults(func=_render)
     import importlib
     for mod in SUBCOMMAND_MODULES:  # each adds its own sub-command: add_cli(subparsers)
@@ -107,6 +112,23 @@ def _device(name: str):
     return dev
 
 
+def parse_size(text: str, where: str = "--max-memory") -> int:
+    """``4G``, ``512M``, ``100K`` or a number of bytes."""
+    from ._checks import TexreliefError
+    t = str(text).strip().upper().removesuffix("B").removesuffix("I")
+    mult = 1
+    if t and t[-1] in "KMGT":
+        mult = 1 << (10 * ("KMGT".index(t[-1]) + 1))
+        t = t[:-1]
+    try:
+        v = float(t) * mult
+    except ValueError:
+        raise TexreliefError(f"{where}: expected a size such as 4G or 512M, got {text!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise TexreliefError(f"{where}: expected a positive size, got {text!r}")
+    return int(v)
+
+
 def _render(args) -> int:
     import torch
 
@@ -131,8 +153,10 @@ def _render(args) -> int:
         scene, cams = scene_from_dict(d, device=device, dtype=dtype)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+    from .render import available_memory
+    budget = parse_size(args.max_memory) if args.max_memory else available_memory(device) // 2
     t0 = time.perf_counter()
-    res = render(scene, cams, batch_size=args.batch)
+    res = render(scene, cams, batch_size=args.batch, max_memory=budget, compile=args.compile)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     dt = time.perf_counter() - t0

@@ -394,6 +394,10 @@ def _study_text(st) -> str:
         n_all = len(st.elevations) * len(st.presets)
         rough = [e for e in st.elevations for p in st.presets
                  if v("uv_jump", p, "offset", e) > v("uv_jump", p, "offset_limited", e)]
+        ratios = [v("uv_jump", p, "offset", e) / v("uv_jump", p, "offset_limited", e)
+                  for e in st.elevations for p in st.presets if e < 30]
+        ratio_txt = f"; below 30° by {min(ratios):.1f}x to {max(ratios):.1f}x" if ratios else ""
+        psnrs = [v("psnr", pre, m, e) for m in ("offset", "offset_limited") for e in st.elevations if e < 80]
         lines.append(
             f"**The division by v_z is right, and it is also what makes the leaks worse.** With the division "
             f"(`offset`) the mean uv error against the true geometry is smaller than without it (`offset_limited`) "
@@ -408,9 +412,13 @@ def _study_text(st) -> str:
             f"{v('uv_median', pre, 'offset', e10):.0f}, and the error jumps by "
             f"{v('uv_jump', pre, 'offset', e10):.1f} texels on average from one pixel to the next, against "
             f"{v('uv_jump', pre, 'offset_limited', e10):.1f} without the division (larger with it in {len(rough)} "
-            f"of the {n_all} cases, by far below 45°). Those jumps are the leaks the report saw. PSNR hardly "
-            f"separates the two: a few pixels that land on mortar instead of brick, or the reverse, dominate "
-            f"its mean squared error.")
+            f"of the {n_all} cases{ratio_txt}). Those jumps are the leaks the report saw.")
+        if psnrs:
+            lines[-1] += (f" PSNR is a blunter measure: on {pre} both variants stay between {min(psnrs):.0f} and "
+                          f"{max(psnrs):.0f} dB up to {max(e for e in st.elevations if e < 80):g}°: much of the "
+                          f"squared error comes from the minority of pixels whose lookup lands on the wrong "
+                          f"material (a joint instead of a brick or a stone, or the reverse), and both variants "
+                          f"have those.")
         lines.append(
             "Why: eq. 7 reads the height at the *unshifted* uv, the point where the ray meets the base plane, not "
             "where it meets the relief. On a plateau that is the right height and the division gives the exact "

@@ -61,7 +61,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     """
     d = _per_height(v_t)
     n = int(layers)
-    tol = _HIT_ULPS * torch.finfo(uv.dtype).eps * scale
+    tol = _HIT_ULPS * torch.finfo(uv.dtype).eps * (scale.detach() if isinstance(scale, torch.Tensor) else scale)
     found = torch.zeros(uv.shape[:-1] + (1,), dtype=torch.bool, device=uv.device)
     h_hit = torch.zeros(uv.shape[:-1] + (1,), dtype=uv.dtype, device=uv.device)  # ray height H_k at the hit
     gap_prev = torch.zeros_like(h_hit)          # H_{k-1} - s h(uv_{k-1})
@@ -74,7 +74,8 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         gap = hk - surf
         hit = (gap <= tol) if k < n else torch.ones_like(found)
         new = hit & ~found
-        h_hit = torch.where(new, torch.full_like(h_hit, hk), h_hit)
+        h_hit = torch.where(new, hk, h_hit) if isinstance(hk, torch.Tensor) else \
+            torch.where(new, torch.full_like(h_hit, hk), h_hit)
         gap_at_prev = torch.where(new, gap_prev, gap_at_prev)
         gap_at_hit = torch.where(new, gap, gap_at_hit)
         if k == 0:
@@ -100,10 +101,39 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
             hi = torch.where(below, mid, hi)
             lo = torch.where(below, lo, mid)
         hstar = 0.5 * (lo + hi)
+        if _wants_grad(uv, v_t, scale, height):
+            hstar = _implicit_gradient(hstar, lo, hi, uv, d, height, scale)
     else:
         raise ValueError(f"march(): unknown refine {refine!r}")
     hstar = torch.where(first, h_hit, hstar)
     return uv + hstar * d
+
+
+def _wants_grad(uv, v_t, scale, height) -> bool:
+    if not torch.is_grad_enabled():
+        return False
+    return bool(uv.requires_grad or v_t.requires_grad or getattr(height, "requires_grad", False)
+                or (isinstance(scale, torch.Tensor) and scale.requires_grad))
+
+
+def _implicit_gradient(hstar, lo, hi, uv, d, height, scale):
+    """The same value, with the gradient of the true root of ``f(H) = H - s h(uv + H d)``.
+
+    Bisection's midpoint does not move with h, so it has no gradient; the implicit
+    function theorem gives ``dH/dtheta = -(df/dtheta) / f'(H)``, with ``f'`` the secant
+    over the final bracket. ``H + (g - g.detach())`` keeps the value and carries it.
+    """
+    h0 = hstar.detach()
+    with torch.no_grad():
+        flo = lo - scale * height(uv + lo * d)
+        fhi = hi - scale * height(uv + hi * d)
+        span = hi - lo
+        slope = torch.where(span.abs() > 0, (fhi - flo) / torch.where(span.abs() > 0, span, torch.ones_like(span)),
+                            torch.ones_like(span))
+        slope = torch.where(slope.abs() > 1e-12, slope, torch.ones_like(slope))
+    f = h0 - scale * height(uv + h0 * d)
+    g = -f / slope
+    return h0 + (g - g.detach())
 
 
 def parallax_uv(mode: str, uv, v_t, height: HeightFetch, scale: float, layers: int = 32) -> torch.Tensor:

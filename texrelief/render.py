@@ -22,7 +22,72 @@ from .scene import Scene
 from .shading import decode_normal, phong, shading_normal
 
 #: pixels (views x H x W) shaded at once when ``batch_size`` is not given
-PIXELS_PER_CHUNK = 1 << 20
+PIXELS_PER_CHUNK = 1 << 19
+#: bytes per pixel of the returned buffers (rgb, position, normal, albedo 3 each, uv 2, depth, ao,
+#: coverage 1 each, as floats, plus the mask byte)
+_OUT_FLOATS = 17
+#: working bytes per pixel of a chunk in flight, per byte of the dtype (z-buffer, the drawn pixels'
+#: surface and shading temporaries; measured peak over several scenes, rounded up)
+_WORK_FLOATS = 32
+#: fixed working set: one block of triangles and one block of candidate pixels
+_FIXED_BYTES = 128 << 20
+
+
+def available_memory(device) -> int:
+    """Free memory of ``device`` in bytes (MemAvailable on Linux CPUs, cudaMemGetInfo on CUDA)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 8 << 30
+
+
+def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32) -> dict:
+    """Bytes a render needs: ``outputs`` (all views), ``maps_and_grid``, ``chunk`` (one chunk in
+    flight) and their ``total``."""
+    fb = torch.finfo(dtype).bits // 8
+    hw = cameras.width * cameras.height
+    b = len(cameras)
+    mat = scene.material
+    maps = sum(getattr(mat, n)[0].numel() * mat.batch_size for n in ("albedo", "height", "normal", "ao")) * fb * 2
+    lattice = (scene.grid + 1) ** 2 * fb * (mat.batch_size if scene.displaced else 1)
+    if scene.normal == "geometry" and scene.displaced:
+        lattice *= 4
+    outputs = b * hw * (_OUT_FLOATS * fb + 1)
+    samples = scene.samples
+    chunk = min(batch_size, b) * hw * fb * (_WORK_FLOATS + (2 * _OUT_FLOATS if samples > 1 else 0)) + _FIXED_BYTES
+    return {"outputs": outputs, "maps_and_grid": maps + lattice, "chunk": chunk,
+            "total": outputs + maps + lattice + chunk}
+
+
+def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=torch.float32,
+               batch_size: int | None = None) -> int:
+    """Views per chunk that keep :func:`estimate_memory` under ``max_memory`` bytes.
+
+    Raises :class:`~texrelief.TexreliefError` saying what to lower when even one view
+    per chunk does not fit.
+    """
+    hw = cameras.height * cameras.width
+    bs = batch_size or max(1, PIXELS_PER_CHUNK // hw)
+    if max_memory is None:
+        return bs
+    while bs > 1 and estimate_memory(scene, cameras, bs, dtype)["total"] > max_memory:
+        bs //= 2
+    est = estimate_memory(scene, cameras, bs, dtype)
+    if est["total"] > max_memory:
+        gib = 1 << 30
+        raise TexreliefError(
+            f"render(): needs about {est['total'] / gib:.2f} GiB (buffers returned {est['outputs'] / gib:.2f} GiB, "
+            f"maps and grid {est['maps_and_grid'] / gib:.2f} GiB, one view in flight {est['chunk'] / gib:.2f} GiB) "
+            f"but max_memory is {max_memory / gib:.2f} GiB: lower the number of views per call, the image size, "
+            "image.samples or the grid, or raise --max-memory")
+    return bs
 
 
 @dataclass(frozen=True)
@@ -112,7 +177,8 @@ def _take(pm: PaddedMap, sl: slice) -> PaddedMap:
 
 
 def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: int | None = None,
-           keep_gbuffer: bool = False, progress=None, compile: bool = False) -> RenderResult:
+           keep_gbuffer: bool = False, progress=None, compile: bool = False,
+           max_memory: int | None = None) -> RenderResult:
     """Render every camera of ``cameras`` of ``scene``.
 
     Args:
@@ -124,6 +190,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         progress: optional callable ``progress(done_views, total_views)``.
         compile: run the hot stages through ``torch.compile`` (see :mod:`texrelief._compile`;
             the first call compiles for tens of seconds).
+        max_memory: memory budget in bytes: views are split into smaller chunks to stay under it,
+            or a :class:`~texrelief.TexreliefError` says what to lower (see :func:`estimate_memory`).
 
     Returns:
         A :class:`RenderResult` on the scene's device and dtype.
@@ -147,27 +215,41 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     if m not in (1, b):
         raise TexreliefError(f"render(): cameras has {b} views but material has {m} (expected 1 or {b})")
     cameras = cameras.to(device=device, dtype=dtype)
-    hw = cameras.height * cameras.width
-    if batch_size is None:
-        batch_size = max(1, PIXELS_PER_CHUNK // hw)
-    if batch_size < 1:
+    if batch_size is not None and batch_size < 1:
         raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
+    batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size)
     with _flush_denormals(), compiling(compile):
         prep = _Prepared(scene, device, dtype)
-        parts = []
+        out = None
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
-            parts.append(_render_samples(scene, prep, cameras[sl], sl, keep_gbuffer))
+            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer)
+            if s0 == 0 and sl.stop == b:
+                return part  # one chunk: no copy
+            if out is None:  # the whole result, filled chunk by chunk (no concatenation of parts)
+                out = {f: _empty_like_batch(getattr(part, f), b) for f in _FIELDS}
+                gb = {k: _empty_like_batch(getattr(part.gbuffer, k), b) for k in GBuffer.__dataclass_fields__} \
+                    if keep_gbuffer else None
+            for f in _FIELDS:
+                out[f][sl] = getattr(part, f)
+            if keep_gbuffer:
+                for k in gb:
+                    gb[k][sl] = getattr(part.gbuffer, k)
+            del part
             if progress is not None:
                 progress(sl.stop, b)
-    if len(parts) == 1:
-        return parts[0]
-    fields = {f: torch.cat([getattr(p, f) for p in parts], 0)
-              for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao", "coverage")}
-    gb = None
-    if keep_gbuffer:
-        gb = GBuffer(**{k: torch.cat([getattr(p.gbuffer, k) for p in parts], 0) for k in GBuffer.__dataclass_fields__})
-    return RenderResult(**fields, gbuffer=gb)
+    return RenderResult(**out, gbuffer=GBuffer(**gb) if keep_gbuffer else None)
+
+
+_FIELDS = ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao", "coverage")
+
+
+def _empty_like_batch(t: torch.Tensor, b: int) -> torch.Tensor:
+    """An uninitialised ``(b, ...)`` tensor with ``t``'s trailing shape, dtype, device and memory layout."""
+    shape = (b,) + tuple(t.shape[1:])
+    if t.dim() == 4 and not t.is_contiguous() and t.is_contiguous(memory_format=torch.channels_last):
+        return torch.empty(shape, dtype=t.dtype, device=t.device, memory_format=torch.channels_last)
+    return torch.empty(shape, dtype=t.dtype, device=t.device)
 
 
 def sample_offsets(samples: int) -> list:

@@ -89,7 +89,13 @@ class PointSampler:
     def __init__(self, pm: PaddedMap, counts: list | None = None, pieces: int | None = None):
         self.pm = pm
         self.counts = counts
-        self.pieces = pieces if pieces is not None else max(1, torch.get_num_threads())
+        if pieces is None:  # grid_sample's CPU kernel parallelises over the batch only
+            pieces = 1 if pm.data.device.type != "cpu" else max(1, torch.get_num_threads())
+        self.pieces = pieces
+
+    @property
+    def requires_grad(self) -> bool:
+        return self.pm.data.requires_grad
 
     def __call__(self, uv: torch.Tensor) -> torch.Tensor:
         pm = self.pm

@@ -21,6 +21,7 @@ from .parallax import MODES as PARALLAX_MODES
 from .shading import NORMAL_MODES
 
 PHONG_MODELS = ("phong", "blinn")
+FILTERS = ("bilinear", "trilinear", "anisotropic")
 LIGHT_TYPES = ("point", "directional")
 
 
@@ -61,6 +62,17 @@ class Parallax:
 
 
 @dataclass(frozen=True)
+class Shadows:
+    """Self-shadowing of the relief by the lights (beyond SCENE.md; off by default): a march
+    through the height field toward each light, ``layers`` steps at grazing light (fewer when
+    the light is high), ``softness`` 0 for hard shadows (see :mod:`texrelief.shadows`)."""
+
+    enabled: bool = False
+    layers: int = 32
+    softness: float = 1.0
+
+
+@dataclass(frozen=True)
 class Scene:
     """Everything of a render but the cameras (SCENE.md).
 
@@ -77,6 +89,8 @@ class Scene:
         phong: :class:`Phong` constants.
         background: RGB where nothing is drawn.
         samples: samples per pixel (anti-aliasing; 1 = one sample at the pixel centre, the page's).
+        filtering: map filtering, ``bilinear`` (the page's), ``trilinear`` (mipmaps) or ``anisotropic``.
+        shadows: :class:`Shadows` settings (off by default).
     """
 
     material: Material = field(default_factory=Material.neutral)
@@ -90,6 +104,8 @@ class Scene:
     phong: Phong = field(default_factory=Phong)
     background: tuple = (0.0, 0.0, 0.0)
     samples: int = 1
+    filtering: str = "bilinear"
+    shadows: Shadows = field(default_factory=Shadows)
 
     def __post_init__(self):
         check_int(self.grid, "grid", lo=1, hi=1 << 15)
@@ -116,6 +132,9 @@ class Scene:
                 raise SceneError(f"lights[{i}].direction: must not be zero")
         check_vec(list(self.background), "image.background")
         check_samples(self.samples)
+        check_choice(self.filtering, "filtering", FILTERS)
+        check_int(self.shadows.layers, "shadows.layers", lo=1, hi=4096)
+        check_range(self.shadows.softness, "shadows.softness", 0)
 
     @property
     def displaced(self) -> bool:
@@ -126,7 +145,7 @@ class Scene:
 # ----------------------------------------------------------------------------- scene file
 
 TOP_KEYS = ("material", "grid", "height_scale", "displace", "normal", "ao", "parallax", "light", "lights",
-            "phong", "cameras", "image")
+            "phong", "cameras", "image", "filtering", "shadows")
 MATERIAL_KEYS = ("albedo", "height", "normal", "ao", "flip_green", "preset", "size", "derive")
 CAMERA_KEYS = ("eye", "target", "up", "fov_y")
 IMAGE_KEYS = ("width", "height", "background", "samples")
@@ -215,8 +234,14 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
     height = check_int(im.get("height", 256), "image.height", lo=1, hi=1 << 15)
     background = check_vec(im.get("background", [0, 0, 0]), "image.background")
     samples = check_samples(im.get("samples", 1))
+    filtering = check_choice(d.get("filtering", "bilinear"), "filtering", FILTERS)
+    sh = check_keys(d.get("shadows", {}), "shadows", ("enabled", "layers", "softness"))
+    shadows = Shadows(enabled=check_bool(sh.get("enabled", False), "shadows.enabled"),
+                      layers=check_int(sh.get("layers", 32), "shadows.layers", lo=1, hi=4096),
+                      softness=check_range(sh.get("softness", 1.0), "shadows.softness", 0))
     scene = Scene(material=material, grid=grid, height_scale=height_scale, displace=displace, normal=normal, ao=ao,
-                  parallax=parallax, lights=lights, phong=phong, background=background, samples=samples)
+                  parallax=parallax, lights=lights, phong=phong, background=background, samples=samples,
+                  filtering=filtering, shadows=shadows)
     cams = d.get("cameras", [{"eye": [0, 1.5, 2.0]}])
     if not isinstance(cams, list) or not cams:
         raise SceneError(f"cameras: expected a non-empty list of cameras, got {cams!r}")
@@ -305,20 +330,25 @@ def scene_to_dict(scene: Scene, cameras: Cameras, material: dict | None = None) 
     d: dict = {}
     if material is not None:
         d["material"] = material
-    d.update({"grid": scene.grid, "height_scale": scene.height_scale, "displace": scene.displaced,
+    d.update({"grid": scene.grid, "height_scale": float(scene.height_scale), "displace": scene.displaced,
               "normal": scene.normal, "ao": scene.ao,
               "parallax": {"mode": scene.parallax.mode, "layers": scene.parallax.layers,
                            "discard": scene.parallax.discard}})
     if len(scene.lights) == 1 and scene.lights[0].type == "point":
-        d["light"] = {"position": list(scene.lights[0].position), "color": list(scene.lights[0].color)}
+        d["light"] = {"position": [float(x) for x in scene.lights[0].position],
+                      "color": [float(x) for x in scene.lights[0].color]}
     else:
         d["lights"] = [({"type": "point", "position": list(lt.position)} if lt.type == "point" else
                         {"type": "directional", "direction": list(lt.direction)}) | {"color": list(lt.color)}
                        for lt in scene.lights]
-    d["phong"] = {"ka": scene.phong.ka, "kd": scene.phong.kd, "ks": scene.phong.ks,
-                  "shininess": scene.phong.shininess}
+    d["phong"] = {"ka": float(scene.phong.ka), "kd": float(scene.phong.kd), "ks": float(scene.phong.ks),
+                  "shininess": float(scene.phong.shininess)}
     if scene.phong.model != "phong":
         d["phong"]["model"] = scene.phong.model
+    if scene.filtering != "bilinear":
+        d["filtering"] = scene.filtering
+    if scene.shadows.enabled:
+        d["shadows"] = {"enabled": True, "layers": scene.shadows.layers, "softness": float(scene.shadows.softness)}
     d["cameras"] = [cameras.to_dict(i) for i in range(len(cameras))]
     d["image"] = {"width": cameras.width, "height": cameras.height, "background": list(scene.background)}
     if scene.samples != 1:
