@@ -73,7 +73,8 @@ def dense_hard_shadow(tex, uv, h0, lt, scale, steps=10000):
         t = np.linspace(0, (scale - h0[i]) / lt[i, 2], steps + 1)[1:]
         p = uv[i] + t[:, None] * lt[i, :2] / 2
         pen = scale * bilinear_np(tex, p) - (h0[i] + t * lt[i, 2])
-        out[i] = 0.0 if (pen > 1e-12).any() else 1.0
+        inside = ((p >= 0) & (p <= 1)).all(-1)  # past the square's border nothing casts a shadow
+        out[i] = 0.0 if (inside & (pen > 1e-12)).any() else 1.0
     return out
 
 

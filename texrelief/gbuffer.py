@@ -35,6 +35,8 @@ class Surface:
         normal: ``(N, 3)`` unit interpolated vertex normal (+y for a flat grid or when not needed).
         bary: ``(N, 3)`` barycentrics of the point in the triangle's corners (see :mod:`texrelief.grid`).
         shape: ``(B, H, W)``.
+        duv_dx, duv_dy: ``(N, 2)`` uv change per pixel step right / down (analytic, on the
+            triangle's plane), when asked for (mipmap filtering); else None.
     """
 
     index: torch.Tensor
@@ -47,6 +49,8 @@ class Surface:
     normal: torch.Tensor
     bary: torch.Tensor
     shape: tuple
+    duv_dx: torch.Tensor | None = None
+    duv_dy: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -88,14 +92,16 @@ class GBuffer:
                        normal=img(s.normal, 3), tri_id=img(s.tri_id, fill=-1), bary=img(s.bary, 3))
 
 
-def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: torch.Tensor) -> Surface:
+def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: torch.Tensor,
+                 derivatives: bool = False) -> Surface:
     """The drawn pixels of the grid and their attributes.
 
     Args:
         hf: the grid (``hf.y`` with M = 1 or B elements).
         vnormals: ``(M, n+1, n+1, 3)`` vertex normals, or None (normals +y).
         cams: the B cameras the z-buffer was drawn for.
-        zbuf: ``(B * H * W,)`` from :func:`texrelief.render.rasterize_grid`.
+        zbuf: ``(B * H * W,)`` from :func:`texrelief.raster.rasterize_grid`.
+        derivatives: also give the analytic uv derivatives per pixel step.
     """
     b, h, w = len(cams), cams.height, cams.width
     dt = hf.y.dtype
@@ -108,15 +114,16 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     ty = torch.tan(torch.deg2rad(cams.fov_y) / 2)
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
-    tid, t, pos, uv, bary, nrm = _surface(index, key, view, cams.eye, right, up, back, ty, hf.y.reshape(-1), vn,
-                                          hf.n, hf.y.shape[0] > 1, h, w, float(dx), float(dy))
+    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, key, view, cams.eye, right, up, back, ty,
+                                                    hf.y.reshape(-1), vn, hf.n, hf.y.shape[0] > 1, h, w,
+                                                    float(dx), float(dy), derivatives)
     return Surface(index=index, view=view, counts=counts, tri_id=tid, depth=t, position=pos, uv=uv, normal=nrm,
-                   bary=bary, shape=(b, h, w))
+                   bary=bary, shape=(b, h, w), duv_dx=dx_, duv_dy=dy_)
 
 
 @maybe_compiled
 def _surface(index, key, view, eye, right, up, back, ty, yf, vn, n: int, per_view: bool, h: int, w: int,
-             dx: float = 0.0, dy: float = 0.0):
+             dx: float = 0.0, dy: float = 0.0, derivatives: bool = False):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring)."""
     dt = yf.dtype
     tid = key & 0xFFFFFFFF
@@ -164,4 +171,16 @@ def _surface(index, key, view, eye, right, up, back, ty, yf, vn, n: int, per_vie
         c1 = torch.where(half1, base + n + 2, base + 1)
         c2 = base + n + 1
         nrm = normalize3(bary[:, 0:1] * vn[c0] + bary[:, 1:2] * vn[c1] + bary[:, 2:3] * vn[c2])
-    return tid, t, pos, uv, bary, nrm
+    duv_dx = duv_dy = None
+    if derivatives:  # d P / d pixel on the plane: t (d ray - ray (d ray . n) / (ray . n)), uv = (x + 1, 1 - z) / 2
+        tx = (ty * (w / h))[view]
+        dr_x = (2.0 / w) * tx[:, None] * right[view]
+        dr_y = -(2.0 / h) * ty[view][:, None] * up[view]
+        nvec = torch.stack([nx, torch.full_like(nx, d * d), nz], -1)
+        den_s = torch.where(ok, den, torch.ones_like(den))[:, None]
+        out = []
+        for dr in (dr_x, dr_y):
+            dp = t[:, None] * (dr - ray * (dr * nvec).sum(-1, keepdim=True) / den_s)
+            out.append(torch.stack([dp[:, 0] * 0.5, -dp[:, 2] * 0.5], -1))
+        duv_dx, duv_dy = out
+    return tid, t, pos, uv, bary, nrm, duv_dx, duv_dy

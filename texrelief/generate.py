@@ -303,6 +303,8 @@ def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, c
                         while len(pending) > (RENDER_CHUNK if c0 + RENDER_CHUNK < r.stop else 0):
                             tw.write(pending.popleft().result())
                             advance(1)
+                            if _STOP["signal"] is not None:
+                                raise KeyboardInterrupt
                 finally:
                     pool.shutdown(wait=True, cancel_futures=True)
             raw.flush()
@@ -404,8 +406,9 @@ def _generate(args) -> int:
     spec = load_spec(args.spec) if args.spec else default_spec()
     if args.seed is not None:
         spec = replace(spec, seed=check_int(args.seed, "--seed", lo=0, hi=(1 << 63) - 1))
-    old = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, _interrupt)  # Slurm / torchrun stop with SIGTERM: clean up like Ctrl-C
+    # Ctrl-C, and SIGTERM (how Slurm and torchrun stop a job), clean up and exit 130
+    old = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    _STOP["signal"] = None
     try:
         generate(spec, args.out, args.count, args.shard_size, rank, world, device, args.batch,
                  compress=not args.uncompressed, progress=not args.quiet)
@@ -415,9 +418,16 @@ def _generate(args) -> int:
               "re-run the same command to resume", file=sys.stderr)
         return 1
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     return 0
 
 
+_STOP = {"signal": None}
+
+
 def _interrupt(signum, frame):
+    """Raise KeyboardInterrupt now, and remember the request: an exception raised while Python runs a
+    finaliser (``__del__``) is dropped, so the shard loop checks the flag after every sample too."""
+    _STOP["signal"] = signum
     raise KeyboardInterrupt

@@ -17,10 +17,14 @@ from .gbuffer import GBuffer, Surface, grid_surface
 from .grid import Heightfield, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
 from .raster import rasterize_grid
+from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
 from .sampling import PaddedMap, PointSampler, prepare
+from .shadows import shadow_factor, tangent_light
 from .scene import Scene
 from .shading import decode_normal, phong, shading_normal
 
+#: most trilinear taps along a footprint with ``filtering: anisotropic`` (as a 8x anisotropic filter)
+ANISOTROPY = 8
 #: pixels (views x H x W) shaded at once when ``batch_size`` is not given
 PIXELS_PER_CHUNK = 1 << 19
 #: bytes per pixel of the returned buffers (rgb, position, normal, albedo 3 each, uv 2, depth, ao,
@@ -164,13 +168,19 @@ class _Prepared:
                     break
             else:
                 self.groups.append([t, [(name, 0, t.shape[1])]])
-        self.groups = [(prepare(t), layout) for t, layout in self.groups]
+        if scene.filtering == "bilinear":
+            self.groups = [(prepare(t), layout) for t, layout in self.groups]
+        else:  # a mip chain per packed group, built once per render
+            self.groups = [(build_mips(t), layout) for t, layout in self.groups]
         displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given
         self.hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype)
         self.vnormals = vertex_normals(self.hf) if (displaced and scene.normal == "geometry") else None
 
 
-def _take(pm: PaddedMap, sl: slice) -> PaddedMap:
+def _take(pm, sl: slice):
+    """The views ``sl`` of a per-view map (or of each level of a mip chain); a shared map as is."""
+    if isinstance(pm, list):
+        return [_take(p, sl) for p in pm]
     if pm.data.shape[0] == 1:
         return pm
     return PaddedMap(pm.data[sl], pm.h, pm.w)
@@ -295,7 +305,7 @@ def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_
         hf = Heightfield(hf.n, hf.y[sl])
     vn = prep.vnormals[sl] if (prep.vnormals is not None and prep.vnormals.shape[0] > 1) else prep.vnormals
     zbuf = rasterize_grid(hf, cams)
-    surf = grid_surface(hf, vn, cams, zbuf)
+    surf = grid_surface(hf, vn, cams, zbuf, derivatives=scene.filtering != "bilinear")
     out = shade(scene, prep, cams, surf, sl)
     gb = GBuffer.from_surface(surf) if keep_gbuffer else None
     return _assemble(scene, surf, out, gb)
@@ -310,15 +320,22 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     eye = cams.eye.to(uv.dtype)[surf.view]
     mode = scene.parallax.mode
     keep = None
+    height = PointSampler(_take(prep.height, sl), surf.counts)
     if mode != "none":
         v_t = tangent_view(eye, surf.position)
-        height = PointSampler(_take(prep.height, sl), surf.counts)
         uv = parallax_uv(mode, uv, v_t, height, scale=scene.height_scale, layers=scene.parallax.layers)
         if scene.parallax.discard:
             keep = inside_unit_square(uv)
     maps = {}
     for pm, layout in prep.groups:
-        vals = PointSampler(_take(pm, sl), surf.counts)(uv)
+        pm = _take(pm, sl)
+        if scene.filtering == "bilinear":
+            vals = PointSampler(pm, surf.counts)(uv)
+        elif scene.filtering == "trilinear":
+            lod = lod_from_derivatives(surf.duv_dx, surf.duv_dy, pm[0].h, pm[0].w, levels=len(pm))
+            vals = sample_trilinear(pm, uv, lod, surf.counts)
+        else:
+            vals = sample_anisotropic(pm, uv, surf.duv_dx, surf.duv_dy, ANISOTROPY, surf.counts)
         for name, c0, c in layout:
             maps[name] = vals[:, c0:c0 + c]
     albedo = maps["albedo"]
@@ -328,7 +345,13 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     ph = scene.phong
     lights = [(k, _per_pixel(v, surf.view), _per_pixel(c, surf.view)) for k, v, c in
               (lt.as_shading() for lt in scene.lights)]
-    rgb = phong(surf.position, n, albedo, eye, lights, ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model)
+    vis = None
+    if scene.shadows.enabled:  # the relief's shadow on itself, one visibility per light
+        h_at = scene.height_scale * height(uv)[:, 0]
+        vis = [shadow_factor(uv, h_at, tangent_light(k, v, surf.position), height, scene.height_scale,
+                             scene.shadows.layers, scene.shadows.softness)[:, None] for k, v, _ in lights]
+    rgb = phong(surf.position, n, albedo, eye, lights, ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model,
+                visibility=vis)
     if ao is None:
         ao = torch.ones_like(albedo[:, :1])
     return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}

@@ -69,7 +69,7 @@ def _power(x: torch.Tensor, e) -> torch.Tensor:
 
 
 @maybe_compiled
-def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None, model="phong"):
+def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None, model="phong", visibility=None):
     """Report equations 1-4 with the AO map on the ambient term.
 
     Args:
@@ -80,6 +80,7 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
         ka, kd, ks, shininess: Phong constants (floats or tensors broadcastable to ``(..., 1)``).
         ao: ``(..., 1)`` ambient occlusion or None (1).
         model: ``phong`` (r . v) or ``blinn`` (n . h with h = normalize(u_L + v)).
+        visibility: None, or one ``(..., 1)`` shadow factor per light multiplying its I_d and I_s.
 
     Returns:
         ``(..., 3)`` colour clamped to [0, 1].
@@ -88,7 +89,7 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
     ia = ka if ao is None else ka * ao
     diffuse = torch.zeros_like(albedo)
     spec = torch.zeros_like(albedo)
-    for kind, vec, color in lights:
+    for li, (kind, vec, color) in enumerate(lights):
         vec = torch.as_tensor(vec, dtype=position.dtype, device=position.device)
         col = torch.as_tensor(color, dtype=position.dtype, device=position.device)
         if kind == "point":
@@ -102,6 +103,8 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
         else:
             r = 2 * ndl * normal - ul
             base = (r * v).sum(-1, keepdim=True)
+        if visibility is not None:
+            col = col * visibility[li]
         diffuse = diffuse + col * (kd * ndl.clamp(0, 1))
         spec = spec + col * (ks * _power(base.clamp(0, 1), shininess))
     return ((ia + diffuse) * albedo + spec).clamp(0, 1)

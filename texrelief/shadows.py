@@ -141,13 +141,15 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
     step_uv = lt[:, :2] * (t_top / (2 * nf))[:, None]                     # uv step per sample
     step_h = t_top * lz / nf                                              # ray height step per sample
     tol = _UNDER_ULPS * torch.finfo(dt).eps * scale
-    inv_scale = 1.0 / scale if scale > 0 else 0.0
+    inv_scale = 1.0 / scale if float(scale) > 0 else 0.0
     worst = torch.zeros(n, dtype=dt, device=dev)                          # P, the weighted penetration
     under = torch.zeros(n, dtype=torch.bool, device=dev)
     kmax = int(count[above].max()) if bool(above.any()) else 0
     for k in range(1, kmax + 1):
-        live = above & (k <= count)
-        pen = scale * height_fetch(uv + k * step_uv)[:, 0] - (h0 + k * step_h)
+        uv_k = uv + k * step_uv
+        # the surface is the unit square: past its border nothing casts a shadow (no wrap round)
+        live = above & (k <= count) & ((uv_k >= 0) & (uv_k <= 1)).all(-1)
+        pen = scale * height_fetch(uv_k)[:, 0] - (h0 + k * step_h)
         hit = live & (pen > tol)
         under = under | hit
         weighted = pen * inv_scale * (1 - k / nf)
