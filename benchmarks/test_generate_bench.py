@@ -1,65 +1,55 @@
 """samples/s of ``texrelief generate`` at 256x256 (the built-in spec), against rendering alone.
 
-Run: ``pytest benchmarks/test_generate_bench.py --benchmark-only`` (env ``TEXRELIEF_BENCH_DEVICE=cuda``,
-``TEXRELIEF_BENCH_COUNT=N``). Each round renders COUNT samples into a fresh folder in shards of 8;
-the materials are made before the timed part. ``extra_info`` holds samples/s, device, torch, threads
-and the commit.
+Run ``pytest benchmarks/test_generate_bench.py --benchmark-only`` (conftest.py: device, threads;
+``TEXRELIEF_BENCH_COUNT`` samples per round, default 16). Each round renders the samples into a
+fresh folder in shards of 8; the materials are made before the timed part. ``extra_info`` holds
+``samples_per_s`` (from the median) and the machine record. The encoder thread of ``generate``
+wants a core of its own: compare threads1 with threads2 on a 2-core machine.
 """
 import os
-import subprocess
 
 import pytest
-import torch
 
 pytest.importorskip("webdataset")
 
+from conftest import DEVICE, machine_info, sync  # noqa: E402
 from texrelief.data import default_spec, render_samples  # noqa: E402
 from texrelief.generate import generate  # noqa: E402
 
 COUNT = int(os.environ.get("TEXRELIEF_BENCH_COUNT", "16"))
-DEVICE = torch.device(os.environ.get("TEXRELIEF_BENCH_DEVICE", "cpu"))
-
-
-def _sync():
-    if DEVICE.type == "cuda":
-        torch.cuda.synchronize(DEVICE)
 
 
 @pytest.fixture(scope="module")
 def spec():
     s = default_spec()
     assert s.sizes == ((256, 256),)
-    render_samples(s, [0, 1], DEVICE)  # warm-up: both presets generated and cached, kernels touched
-    _sync()
+    for i in range(8):  # warm-up: both presets generated and cached (samples 0..7 use both)
+        render_samples(s, [i], DEVICE)
+    sync()
     return s
 
 
-def _info(benchmark, what):
-    mean = benchmark.stats.stats.mean
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=os.path.dirname(__file__)).stdout.strip()
-    except OSError:
-        commit = "?"
-    benchmark.extra_info.update({"samples_per_s": round(COUNT / mean, 3), "what": what, "count": COUNT,
-                                 "size": "256x256", "device": str(DEVICE), "torch": torch.__version__,
-                                 "threads": torch.get_num_threads(), "commit": commit})
+def _record(benchmark, threads, what):
+    med = benchmark.stats.stats.median
+    benchmark.extra_info.update(machine_info(threads))
+    benchmark.extra_info.update({"what": what, "samples": COUNT, "size": "256x256",
+                                 "samples_per_s": COUNT / med, "ms_per_sample": 1000 * med / COUNT})
 
 
-def test_render_only_256(benchmark, spec):
+def test_render_only_256(benchmark, threads, spec):
     """The baseline: the same samples rendered, nothing encoded or written."""
     def run():
         render_samples(spec, range(COUNT), DEVICE)
-        _sync()
-    benchmark.pedantic(run, rounds=3, warmup_rounds=0)
-    _info(benchmark, "render_samples only")
+        sync()
+    benchmark.pedantic(run, rounds=3, iterations=1, warmup_rounds=0)
+    _record(benchmark, threads, "render_samples only")
 
 
 @pytest.mark.parametrize("compress", [True, False], ids=["npz-deflate", "npz-stored"])
-def test_generate_256(benchmark, spec, tmp_path_factory, compress):
+def test_generate_256(benchmark, threads, spec, tmp_path_factory, compress):
     def setup():
         return (spec, tmp_path_factory.mktemp("gen"), COUNT), {"shard_size": 8, "device": DEVICE,
                                                                "compress": compress, "progress": False,
                                                                "log": lambda m: None}
-    benchmark.pedantic(generate, setup=setup, rounds=3, warmup_rounds=0)
-    _info(benchmark, f"generate, shards of 8, npz {'deflate' if compress else 'stored'}")
+    benchmark.pedantic(generate, setup=setup, rounds=3, iterations=1, warmup_rounds=0)
+    _record(benchmark, threads, f"generate, shards of 8, npz {'deflate' if compress else 'stored'}")

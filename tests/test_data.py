@@ -8,7 +8,7 @@ import torch
 
 from texrelief import render, scene_from_dict
 from texrelief._checks import SceneError
-from texrelief.data import (DEFAULT_SPEC, RenderDataset, RenderIterableDataset, collate, decode_sample, default_spec,
+from texrelief.data import (RenderDataset, RenderIterableDataset, collate, decode_sample, default_spec,
                             draw, encode_sample, load_spec, render_samples, sample_seed, spec_from_dict, spec_to_dict)
 from texrelief.output import to_uint8
 

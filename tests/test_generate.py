@@ -148,6 +148,10 @@ def test_bad_spec_and_other_dataset_exit_2(tmp_path, capsys):
     assert main(["generate", str(bad), "--out", str(out), "--count", "2", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "spec.json: camera.elevation[1]: expected a value in [-90, 90], got 100" in err and not out.exists()
+    (tmp_path / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    bad = spec_file(tmp_path, {**TINY, "materials": [{"albedo": "junk.png"}]})
+    assert main(["generate", str(bad), "--out", str(out), "--count", "2", "--quiet"]) == 2
+    assert "junk.png" in capsys.readouterr().err and not out.exists()  # maps are loaded before anything is written
     good = spec_file(tmp_path)
     assert main(["generate", str(good), "--out", str(out), "--count", "2", "--quiet"]) == 0
     assert main(["generate", str(good), "--out", str(out), "--count", "2", "--quiet", "--seed", "3"]) == 2
@@ -197,26 +201,26 @@ def wait_for_first_shard(proc, out, timeout=120):
         time.sleep(0.005)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM], ids=["SIGKILL", "SIGINT", "SIGTERM"])
 def test_interrupted_run_resumes_to_exactly_n_samples(tmp_path, sig):
     spec, out, n = spec_file(tmp_path, KILL_SPEC), tmp_path / "ds", 40
     proc = start(spec, out, n, 2)
     wait_for_first_shard(proc, out)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    if sig == signal.SIGINT:
-        assert proc.returncode == 130 and "interrupted" in err
-        assert not list(out.glob(".*.tmp"))  # Ctrl-C cleans up its temporary shard
+    if sig != signal.SIGKILL:  # Ctrl-C, or SIGTERM from Slurm / torchrun: cleans up its temporary shard
+        assert proc.returncode == 130 and "interrupted" in err, (proc.returncode, err)
+        assert not list(out.glob(".*.tmp")), list(out.iterdir())
     else:
         assert proc.returncode == -signal.SIGKILL
-    assert not (out / "manifest.json").exists(), "the run finished before the signal: make it longer"
+    assert not (out / "manifest.json").exists(), f"the run did not stop at the signal: {err}"
     left = sorted(p.name for p in out.glob("shard-*.tar"))
-    assert 1 <= len(left) < n // 2
+    assert 1 <= len(left) < n // 2, left
     first = (out / "shard-000000.tar").read_bytes()
     proc = start(spec, out, n, 2)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
-    assert f"{len(left)} complete" in err
+    assert f"{len(left)} complete" in err, err
     man = check_manifest(out, n)
     assert len(man["shards"]) == n // 2 and (out / "shard-000000.tar").read_bytes() == first
     keys = [k.split(".")[0] for k in members(out)]
