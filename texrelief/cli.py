@@ -129,6 +129,10 @@ def parse_size(text: str, where: str = "--max-memory") -> int:
     return int(v)
 
 
+#: public name of the ``--device`` parser, for the other sub-commands
+device_from_name = _device
+
+
 def _render(args) -> int:
     import torch
 
