@@ -110,3 +110,12 @@ def test_bad_options_exit_2(tmp_path):
     r = run("render", str(p), "--out", str(tmp_path / "o"), "--device", "nonsense")
     assert r.returncode == 2 and "--device" in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_bench_prints_views_per_second():
+    r = run("bench", "--quick", "--rounds", "1", "--threads", "1", "--case", "default")
+    assert r.returncode == 0, r.stderr
+    assert "torch" in r.stdout and "threads" in r.stdout and "commit" in r.stdout
+    line = [l for l in r.stdout.splitlines() if l.strip().startswith("default")][0]
+    assert float(line.split()[1]) > 0 and "views/s" in line
+    assert run("bench", "--rounds", "0").returncode == 2

@@ -1,0 +1,110 @@
+"""``texrelief bench``: views/s of the standard cases, to compare machines.
+
+Prints one line per case with the median of a few timed runs (after a
+warm-up), and the device, threads, torch version and commit. The benchmark
+suite proper (with saved baselines and comparisons) is ``pytest benchmarks/``.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import subprocess
+import time
+
+CASES = {
+    "default": "stones, 100x100 displaced grid, normal map, AO, Phong; 16 views at 256x256",
+    "pom": "bricks, flat, occlusion parallax, 32 layers; 16 views at 256x256",
+    "grid1000": "stones, 1000x1000 displaced grid; 4 views at 512x512",
+}
+
+
+def _commit() -> str:
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here,
+                             timeout=10).stdout.strip()
+        return out or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _case(name: str, device, quick: bool):
+    from .cameras import Cameras
+    from .materials import Material
+    from .scene import Parallax, Scene
+    size, views = (128, 4) if quick else (256, 16)
+    if name == "default":
+        scene = Scene(material=Material.preset("stones", device=device))
+    elif name == "pom":
+        scene = Scene(material=Material.preset("bricks", device=device), displace=False,
+                      parallax=Parallax(mode="occlusion", layers=32))
+    else:
+        scene = Scene(material=Material.preset("stones", device=device), grid=300 if quick else 1000)
+        size, views = (256, 2) if quick else (512, 4)
+    cams = Cameras.orbit(views, elevation=40.0, distance=3.2, azimuth0=20.0, width=size, height=size, device=device)
+    return scene, cams
+
+
+def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, cases=None, out=print) -> dict:
+    """Time each case; returns ``{case: views_per_s}`` and prints a line per case."""
+    import torch
+
+    from .render import render
+    device = torch.device(device)
+    if threads:
+        torch.set_num_threads(threads)
+
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or platform.machine())
+    out(f"texrelief bench: device {device} ({name}), {torch.get_num_threads()} threads, torch {torch.__version__}, "
+        f"commit {_commit()}, {'compiled' if compile else 'eager'}{', quick' if quick else ''}")
+    results = {}
+    for case in cases or list(CASES):
+        scene, cams = _case(case, device, quick)
+        render(scene, cams, compile=compile)  # warm-up (and compilation)
+        sync()
+        times = []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            render(scene, cams, compile=compile)
+            sync()
+            times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        results[case] = len(cams) / med
+        out(f"  {case:9s} {results[case]:9.1f} views/s  {1000 * med / len(cams):8.2f} ms/view   ({CASES[case]}"
+            f"{'; quick sizes' if quick else ''})")
+    return results
+
+
+def add_cli(sub) -> None:
+    p = sub.add_parser("bench", help="print views/s of the standard cases (compare machines)",
+                       description="Render the standard cases (" + "; ".join(f"{k}: {v}" for k, v in CASES.items())
+                                   + ") and print views/s with device, threads, torch version and commit.")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--compile", action="store_true", help="time the torch.compile path (after its compilation)")
+    p.add_argument("--quick", action="store_true", help="smaller cases (seconds instead of a minute)")
+    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--case", action="append", choices=list(CASES), help="only these cases (repeatable)")
+    p.set_defaults(func=_main)
+
+
+def _main(args) -> int:
+    from ._checks import TexreliefError
+    from .cli import device_from_name
+    if args.rounds < 1:
+        raise TexreliefError(f"--rounds: expected a positive number, got {args.rounds}")
+    if args.threads is not None and args.threads < 1:
+        raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
+    run_bench(device_from_name(args.device), args.threads, args.compile, args.quick, args.rounds, args.case)
+    return 0
+
+
+if __name__ == "__main__":  # python -m texrelief.bench
+    import sys
+
+    from .cli import main
+    sys.exit(main(["bench", *sys.argv[1:]]))
