@@ -23,7 +23,6 @@ import copy
 import json
 import math
 import os
-import statistics
 import time
 from dataclasses import dataclass, field
 
@@ -135,18 +134,35 @@ def _labelled(img: np.ndarray, label: str) -> np.ndarray:
     return np.asarray(im)
 
 
-def _timed_render(scene: Scene, cams: Cameras, repeats: int = 1):
-    """Render; with ``repeats`` > 1 the median time of that many renders after one warm-up."""
-    times = []
-    res = None
-    for k in range(repeats + (1 if repeats > 1 else 0)):
-        t0 = time.perf_counter()
-        res = render(scene, cams)
-        if res.rgb.device.type == "cuda":
-            torch.cuda.synchronize(res.rgb.device)
-        if repeats == 1 or k > 0:
-            times.append(time.perf_counter() - t0)
-    return res, statistics.median(times)
+def _render_synced(scene: Scene, cams: Cameras):
+    t0 = time.perf_counter()
+    res = render(scene, cams)
+    if res.rgb.device.type == "cuda":
+        torch.cuda.synchronize(res.rgb.device)
+    return res, time.perf_counter() - t0
+
+
+def _where(result: RenderResult) -> str:
+    dev = result.rgb.device
+    if dev.type == "cuda":
+        return f"on {torch.cuda.get_device_name(dev)}"
+    return f"on the CPU, {torch.get_num_threads()} thread{'s' if torch.get_num_threads() > 1 else ''}"
+
+
+def time_renders(scenes, cams: Cameras, repeats: int = 5) -> list:
+    """The best of ``repeats`` render times of each scene, after one warm-up render of each.
+
+    The scenes are timed in turn, round after round, so that a burst of load from
+    another process on a shared machine slows them alike; the minimum is the
+    least disturbed run. Returns ``[(result, seconds), ...]``.
+    """
+    out = [list(_render_synced(sc, cams)) for sc in scenes]
+    best = [math.inf] * len(scenes)
+    for _ in range(repeats):
+        for i, sc in enumerate(scenes):
+            out[i][0], dt = _render_synced(sc, cams)
+            best[i] = min(best[i], dt)
+    return [(o[0], b) for o, b in zip(out, best)]
 
 
 def _uv_error_vs_truth(par: RenderResult, truth: RenderResult, cams: Cameras, top: float, texture_size: int):
@@ -195,9 +211,9 @@ class _Maker:
     def texels(self, name: str) -> int:
         return int(self.material(name).height.shape[-1])
 
-    def panel(self, key, label, preset, cams, repeats=1, **scene_kw) -> Panel:
+    def panel(self, key, label, preset, cams, **scene_kw) -> Panel:
         scene = Scene(material=self.material(preset), **scene_kw)
-        res, dt = _timed_render(scene, cams, repeats)
+        res, dt = _render_synced(scene, cams)
         return Panel(key=key, label=label, scene=scene, cameras=cams, preset=preset, seconds=dt, result=res)
 
     def cams(self, eye, target=(0.0, 0.0, 0.0), fov_y=45.0, up=(0.0, 1.0, 0.0)) -> Cameras:
@@ -218,9 +234,11 @@ class _Maker:
         # zoom on stone borders: a narrow view from the same eye
         zoom = self.cams(SIDE_EYE, (0.15, 0.08, 0.25), fov_y=12.0)
         kw = dict(height_scale=0.2, displace=True, normal="flat", ao=False)
-        coarse = self.panel("grid100", "grid 100x100", "stones", side, repeats=self.repeats, grid=100, **kw)
+        coarse = self.panel("grid100", "grid 100x100", "stones", side, grid=100, **kw)
         fine = self.panel(f"grid{self.fine_grid}", f"grid {self.fine_grid}x{self.fine_grid}", "stones", side,
-                          repeats=self.repeats, grid=self.fine_grid, **kw)
+                          grid=self.fine_grid, **kw)
+        timed = time_renders([coarse.scene, fine.scene], side, self.repeats)
+        (coarse.result, coarse.seconds), (fine.result, fine.seconds) = timed
         zc = self.panel("grid100_zoom", "grid 100, zoom on stone borders", "stones", zoom, grid=100, **kw)
         zf = self.panel(f"grid{self.fine_grid}_zoom", f"grid {self.fine_grid}, same zoom", "stones", zoom,
                         grid=self.fine_grid, **kw)
@@ -234,8 +252,8 @@ class _Maker:
         cap = (f"Height-map displacement (scale 0.2) of the stones, flat normals, seen from the side. "
                f"Left: the report's 100x100 grid, rendered in {1000 * coarse.seconds:.0f} ms; right: "
                f"{self.fine_grid}x{self.fine_grid}, rendered in {1000 * fine.seconds:.0f} ms "
-               f"({ratio:.1f}x slower; median of {self.repeats} renders at {self.size}x{self.size} on this "
-               f"machine's CPU). Only {100 * frac:.1f}% of the pixels change by more than 8/255. The zooms "
+               f"({ratio:.1f}x slower; best of {self.repeats} renders at {self.size}x{self.size}, "
+               f"{_where(coarse.result)}). Only {100 * frac:.1f}% of the pixels change by more than 8/255. The zooms "
                "(bottom) show why the report found the borders between stones no better: the finer grid smooths "
                "the saw-teeth of the 100-grid's cliffs, but the texture is a top view, so a cliff wall is still "
                "the few texels of the border stretched down it, and flat normals give it no shading.")
@@ -502,7 +520,7 @@ FIGURE_KEYS = ("4", "5", "7", "8", "9", "11", "12", "13", "14", "15")
 
 
 def make_figures(out_dir, size: int = 384, fine_grid: int = 1000, texture_size: int | None = None,
-                 study: bool = True, study_options: dict | None = None, device=None, timing_repeats: int = 3,
+                 study: bool = True, study_options: dict | None = None, device=None, timing_repeats: int = 5,
                  keep_results: bool = False, progress: bool = True, docs_dir=None) -> FigureSet:
     """Re-create the report's figures and the parallax error study into ``out_dir``.
 
@@ -514,7 +532,7 @@ def make_figures(out_dir, size: int = 384, fine_grid: int = 1000, texture_size: 
         study: also run :func:`texrelief.study.parallax_study` and write ``parallax_error.png``.
         study_options: keyword arguments for the study (e.g. ``{"elevations": [10, 90], "size": 64}``).
         device: torch device for the renders.
-        timing_repeats: renders timed for Fig. 5 (median, after a warm-up).
+        timing_repeats: renders of each grid timed for Fig. 5 (the best, after a warm-up).
         keep_results: keep every panel's :class:`RenderResult` in the returned panels.
         progress: tqdm progress bars on stderr.
         docs_dir: also write small copies of the figures and the plot there (see :func:`write_docs_copies`).
@@ -533,6 +551,12 @@ def make_figures(out_dir, size: int = 384, fine_grid: int = 1000, texture_size: 
         raise TexreliefError(f"figures: fine_grid must be an integer >= 100, got {fine_grid!r}")
     if timing_repeats < 1:
         raise TexreliefError(f"figures: timing_repeats must be >= 1, got {timing_repeats!r}")
+    if study:
+        try:
+            import matplotlib  # noqa: F401 - the study's plot; checked before the renders, not after
+        except ModuleNotFoundError:
+            raise TexreliefError("figures: the parallax error plot needs matplotlib (pip install "
+                                 "'texrelief[plots]'), or skip the study (study=False, --no-study)") from None
     t0 = time.perf_counter()
     mk = _Maker(size, fine_grid, texture_size, device, timing_repeats)
     steps = [mk.fig04, mk.fig05, mk.fig07, mk.fig08_09, mk.fig11, mk.grazing, mk.fig14]

@@ -34,8 +34,8 @@ the image height shrinks with the elevation so that the square fills the frame.
 
 Example:
     >>> r = parallax_study(elevations=[30], size=32, grid=100, presets=["bricks"], texture_size=64)
-    >>> sorted(r.uv_mean["bricks"])
-    ['occlusion', 'offset', 'offset_limited', 'relief', 'steep']
+    >>> r.columns
+    ['none', 'offset', 'offset_limited', 'steep', 'occlusion', 'relief']
 """
 from __future__ import annotations
 
