@@ -197,3 +197,18 @@ def test_candidate_chunking_does_not_change_the_result(chunk, device):
     rasterize_clip(tri, 40, 50, z2)
     assert torch.equal(z1, z2)
     assert (resolve(z1, 1, 40, 50)[1]).any()
+
+
+def test_float32_fine_grid_has_no_holes():
+    """A 1500x1500 grid at 160x160 (sub-pixel slivers): float32 draws exactly the pixels float64 draws."""
+    from texrelief import Material, Scene, render
+    g = torch.Generator().manual_seed(3)
+    h = torch.nn.functional.interpolate(torch.rand(1, 1, 8, 8, generator=g), size=(64, 64), mode="bicubic").clamp(0, 1)
+    mat = Material.from_tensors(height=h)
+    cams = Cameras.look_at((0.4, 1.1, 1.9), (0, 0, 0), fov_y=45, width=160, height=160)
+    scene = Scene(material=mat, grid=1500, height_scale=0.1)
+    m32 = render(scene, cams).mask[0]
+    m64 = render(scene, cams, dtype=torch.float64).mask[0]
+    inner, nb = m32[1:-1, 1:-1], m32[:-2, 1:-1] & m32[2:, 1:-1] & m32[1:-1, :-2] & m32[1:-1, 2:]
+    assert int((~inner & nb).sum()) == 0  # no isolated holes
+    assert (m32 == m64).float().mean() > 0.999

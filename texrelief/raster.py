@@ -142,7 +142,10 @@ def _setup(flat, h: int, w: int):
     shared edge has exactly negated coefficients, so exactly one of its two triangles takes
     the pixel. Triangles crossing the near plane get a provisional box (``crossing``).
     """
-    e, det = edge_functions(flat)
+    # in float64: on fine grids a float32 determinant can take the wrong sign and flip a sliver,
+    # leaving holes; rounding the coefficients back keeps their exact antisymmetry
+    e, det = edge_functions(flat.double())
+    e, det = e.to(flat.dtype), det.to(flat.dtype)
     sgn = torch.where(det < 0, -torch.ones_like(det), torch.ones_like(det))
     e = e * sgn[:, None, None]  # covered <=> every b_k >= 0
     ea, eb = e[..., 0], e[..., 1]
