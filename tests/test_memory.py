@@ -1,0 +1,62 @@
+"""Resource limits: the memory estimate, automatic chunking under a budget, and the refusal message."""
+import pytest
+import torch
+
+from texrelief import Cameras, Material, Scene, TexreliefError, render
+from texrelief.render import estimate_memory, plan_batch
+
+
+def test_estimate_grows_with_views_pixels_and_samples():
+    scene = Scene(material=Material.neutral())
+    a = estimate_memory(scene, Cameras.orbit(4, width=64, height=64), 4)
+    b = estimate_memory(scene, Cameras.orbit(8, width=64, height=64), 8)
+    c = estimate_memory(scene, Cameras.orbit(4, width=128, height=64), 4)
+    d = estimate_memory(Scene(material=Material.neutral(), samples=4), Cameras.orbit(4, width=64, height=64), 4)
+    assert b["outputs"] == 2 * a["outputs"] and c["outputs"] == 2 * a["outputs"]
+    assert d["chunk"] > a["chunk"]
+    # the returned buffers: 17 floats and a mask byte per pixel
+    assert a["outputs"] == 4 * 64 * 64 * (17 * 4 + 1)
+
+
+def test_a_budget_splits_the_views_into_chunks_with_the_same_result():
+    mat = Material.preset("bricks", size=32)
+    scene = Scene(material=mat, grid=12)
+    cams = Cameras.orbit(6, width=48, height=40)
+    budget = estimate_memory(scene, cams, 3)["total"]  # room for 3 views in flight, not 6
+    assert estimate_memory(scene, cams, 6)["total"] > budget
+    bs = plan_batch(scene, cams, budget)
+    assert bs == 3
+    a = render(scene, cams)
+    b = render(scene, cams, max_memory=budget)
+    assert torch.equal(a.mask, b.mask) and torch.allclose(a.rgb, b.rgb, atol=1e-6)
+
+
+def test_refusal_says_what_to_lower():
+    scene = Scene(material=Material.neutral())
+    cams = Cameras.orbit(64, width=1024, height=1024)
+    with pytest.raises(TexreliefError, match=r"needs about .* GiB .* lower the number of views per call, the image size"):
+        render(scene, cams, max_memory=1 << 30)
+
+
+def test_a_4000_grid_renders_in_bounded_memory():
+    """32M triangles streamed in row blocks: the working set stays far below the grid's size as a mesh
+    (which would be ~1.5 GB of float32 corner coordinates alone)."""
+    import resource
+    scene = Scene(material=Material.preset("stones", size=64), grid=4000)
+    cams = Cameras.orbit(1, width=64, height=48)
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset the peak resident set size (Linux)
+    base = _status("VmRSS:")
+    res = render(scene, cams)
+    peak = _status("VmHWM:") - base
+    assert res.mask.any()
+    assert peak < 600 << 20, f"peak {peak / 2**20:.0f} MiB"
+    del resource
+
+
+def _status(key):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key):
+                return int(line.split()[1]) * 1024
+    pytest.skip("no /proc/self/status")
