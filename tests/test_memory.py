@@ -25,7 +25,7 @@ def test_a_budget_splits_the_views_into_chunks_with_the_same_result():
     budget = estimate_memory(scene, cams, 3)["total"]  # room for 3 views in flight, not 6
     assert estimate_memory(scene, cams, 6)["total"] > budget
     bs = plan_batch(scene, cams, budget)
-    assert bs == 3
+    assert bs == 3  # 6 views halved once
     a = render(scene, cams)
     b = render(scene, cams, max_memory=budget)
     assert torch.equal(a.mask, b.mask) and torch.allclose(a.rgb, b.rgb, atol=1e-6)

@@ -78,7 +78,7 @@ def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=tor
     per chunk does not fit.
     """
     hw = cameras.height * cameras.width
-    bs = batch_size or max(1, PIXELS_PER_CHUNK // hw)
+    bs = min(batch_size or max(1, PIXELS_PER_CHUNK // hw), len(cameras))
     if max_memory is None:
         return bs
     while bs > 1 and estimate_memory(scene, cameras, bs, dtype)["total"] > max_memory:
