@@ -1,0 +1,57 @@
+"""Peak memory of a render against the size of what it returns (issue 3, targets 4 and 5).
+
+Each case runs in a fresh subprocess that resets the peak resident set size (Linux
+``/proc/self/clear_refs``) just before ``render()``; ``extra_info`` holds the peak,
+the returned buffers, the maps, and ``ratio = peak / (buffers + maps)``. The
+10000x10000 grid and the 64-view 1024x1024 batch run with ``TEXRELIEF_BENCH_HUGE=1``.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import machine_info
+
+HUGE = os.environ.get("TEXRELIEF_BENCH_HUGE") == "1"
+
+CHILD = r"""
+import json, sys, torch, texrelief as tr
+grid, views, size = map(int, sys.argv[1:4])
+torch.set_num_threads(1)
+mat = tr.Material.preset("stones")
+scene = tr.Scene(material=mat, grid=grid)
+cams = tr.Cameras.orbit(views, elevation=40.0, distance=3.2, width=size, height=size)
+def status(k):
+    for line in open("/proc/self/status"):
+        if line.startswith(k):
+            return int(line.split()[1]) * 1024
+open("/proc/self/clear_refs", "w").write("5")
+base = status("VmRSS:")
+res = tr.render(scene, cams)
+peak = status("VmHWM:") - base
+out = sum(t.numel() * t.element_size() for t in (res.rgb, res.mask, res.depth, res.position, res.normal, res.uv,
+                                                 res.albedo, res.ao, res.coverage))
+maps = sum(getattr(mat, n).numel() * 4 for n in ("albedo", "height", "normal", "ao"))
+print(json.dumps({"peak": peak, "outputs": out, "maps": maps}))
+"""
+
+CASES = [(100, 32, 256), (1000, 4, 512)] + ([(10000, 1, 512), (100, 64, 1024)] if HUGE else [])
+
+
+@pytest.mark.parametrize("grid,views,size", CASES, ids=[f"grid{g}-{v}x{s}" for g, v, s in CASES])
+def test_peak_memory(benchmark, grid, views, size):
+    benchmark.group = "peak-memory"
+    box = {}
+
+    def run():
+        r = subprocess.run([sys.executable, "-c", CHILD, str(grid), str(views), str(size)], capture_output=True,
+                           text=True, timeout=3000)
+        assert r.returncode == 0, r.stderr
+        box.update(json.loads(r.stdout.strip().splitlines()[-1]))
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    benchmark.extra_info.update(machine_info(1))
+    benchmark.extra_info.update({k: v for k, v in box.items()})
+    benchmark.extra_info["peak_MiB"] = box["peak"] / 2 ** 20
+    benchmark.extra_info["ratio"] = box["peak"] / (box["outputs"] + box["maps"])
