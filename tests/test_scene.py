@@ -21,6 +21,11 @@ def test_defaults_are_the_pages():
     assert cams.up[0].tolist() == [0, 1, 0]
 
 
+def test_every_camera_key_is_optional():
+    _, cams = scene_from_dict({"cameras": [{}, {"fov_y": 30}]})
+    assert cams.eye.tolist() == [[0, 1.5, 2.0], [0, 1.5, 2.0]] and cams.fov_y.tolist() == [45, 30]
+
+
 def test_round_trip_through_scene_to_dict():
     d = {"grid": 7, "height_scale": 0.1, "normal": "geometry", "ao": False,
          "parallax": {"mode": "none", "layers": 5, "discard": False}, "light": {"position": [1, 2, 3], "color": [1, 0.5, 0]},
@@ -50,7 +55,6 @@ BAD = [
     ({"cameras": [{"eye": [0, 1, 2]}, {"eye": [1, 1, 1], "target": [1, 1, 1]}]}, r"cameras\[1\]: eye .* equals target"),
     ({"cameras": [{"eye": [0, 2, 0], "up": [0, 1, 0]}]}, r"cameras\[0\].up: .* parallel"),
     ({"cameras": [{"eye": [0, 1]}]}, r"cameras\[0\].eye: expected a list of 3 numbers"),
-    ({"cameras": [{"target": [0, 1, 0]}]}, r"cameras\[0\].eye: missing"),
     ({"cameras": []}, r"cameras: expected a non-empty list"),
     ({"image": {"width": 0}}, r"image.width: expected an integer in \[1"),
     ({"image": {"height": 0}}, r"image.height"),

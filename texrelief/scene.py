@@ -249,9 +249,7 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
     for i, c in enumerate(cams):
         where = f"cameras[{i}]"
         check_keys(c, where, CAMERA_KEYS)
-        if "eye" not in c:
-            raise SceneError(f"{where}.eye: missing (a camera needs its eye position)")
-        eyes.append(check_vec(c["eye"], f"{where}.eye"))
+        eyes.append(check_vec(c.get("eye", [0, 1.5, 2.0]), f"{where}.eye"))  # every key optional (SCENE.md)
         targets.append(check_vec(c.get("target", [0, 0, 0]), f"{where}.target"))
         ups.append(check_vec(c.get("up", [0, 1, 0]), f"{where}.up"))
         fovs.append(check_range(c.get("fov_y", 45), f"{where}.fov_y", 0, 180, lo_open=True, hi_open=True))
