@@ -1,8 +1,8 @@
 """``texrelief generate``: a randomised, labelled dataset as WebDataset tar shards, resumable.
 
 ``texrelief generate [SPEC.json] --out DIR --count N [--shard-size S]`` renders
-samples ``0 .. N-1`` of a :class:`~texrelief.data.Spec` (the built-in
-:data:`~texrelief.data.DEFAULT_SPEC` without a file) into
+samples ``0 .. N-1`` of a :class:`~texrelief.spec.Spec` (the built-in
+:data:`~texrelief.spec.DEFAULT_SPEC` without a file) into
 
 - ``DIR/shard-000000.tar``, ... : shard s holds samples ``[s S, (s + 1) S)``,
   each as ``KEY.png`` (8-bit rgb), ``KEY.npz`` (float buffers, K, extrinsics)
@@ -26,6 +26,11 @@ and ends with exactly N samples. A larger ``--count`` later keeps the full
 shards and renders the rest; a folder made with another spec, seed, shard size
 or compression is refused. Everything is deterministic: the same arguments give
 the same bytes on the same software stack.
+
+A write that fails (a full disk: ``ENOSPC``) stops the run with one message naming the file and exit
+status 1; the shards completed before are kept, the one being written is removed (no temporary file,
+no partial ``shard-*.tar``), and re-running the same command resumes. ``tests/test_faults.py`` checks
+this, a killed process, and a resume after a crash at each write step (:data:`FAULT_POINTS`).
 """
 from __future__ import annotations
 
@@ -42,7 +47,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 from ._checks import TexreliefError, check_int
-from .data import NPZ_ARRAYS, Spec, default_spec, encode_sample, load_material, load_spec, render_samples, spec_to_dict
+from .data import NPZ_ARRAYS, encode_sample, load_material, render_samples
+from .spec import Spec, default_spec, load_spec, spec_to_dict
 
 FORMAT = "texrelief-webdataset/1"
 MANIFEST = "manifest.json"
@@ -50,6 +56,15 @@ MANIFEST = "manifest.json"
 RENDER_CHUNK = 8
 #: a temporary file untouched for this long belongs to a dead run (any host) and is removed
 STALE_TMP_S = 600
+#: test hook: ``TEXRELIEF_FAULT_AT=POINT:N`` ends the process (``os._exit(FAULT_EXIT)``, no clean-up, as a
+#: kill or a power cut would) the N-th time it reaches POINT; unset, :func:`_fault` does nothing
+FAULT_ENV = "TEXRELIEF_FAULT_AT"
+FAULT_EXIT = 86
+#: the write steps, in order: a sample written to the temporary tar; the temporary tar complete and
+#: fsynced; the sidecar's temporary file written; the sidecar in place; the tar renamed into place; the
+#: manifest's temporary file written
+FAULT_POINTS = ("sample", "tar-synced", "sidecar-tmp", "sidecar-placed", "tar-placed", "manifest-tmp")
+_FAULT_COUNTS: dict = {}
 
 
 def shard_name(s: int) -> str:
@@ -92,7 +107,7 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
     """Render this process's shards of a dataset into ``out`` (see the module docstring).
 
     Args:
-        spec: the :class:`~texrelief.data.Spec` (None: the built-in default).
+        spec: the :class:`~texrelief.spec.Spec` (None: the built-in default).
         out: the dataset folder (created).
         count: N, samples in the whole dataset.
         shard_size: samples per shard.
@@ -215,18 +230,18 @@ def _tmp_name(out, final) -> str:
 
 
 def _remove_stale_tmp(out, shards) -> None:
-    """Remove temporary files of ``shards`` left by a killed run: of this host and a dead pid, or stale."""
+    """Remove temporary files of ``shards`` (and of the manifest) left by a killed run: of this host and
+    a dead pid, or stale."""
     host = socket.gethostname()
-    for s in shards:
-        for final in (shard_name(s), sidecar_name(s)):
-            for p in glob.glob(os.path.join(glob.escape(out), f".{final}.*.tmp")):
-                parts = os.path.basename(p)[len(final) + 2:-len(".tmp")].rsplit(".", 1)
-                dead = len(parts) == 2 and parts[0] == host and parts[1].isdigit() and not _alive(int(parts[1]))
-                try:
-                    if dead or time.time() - os.path.getmtime(p) > STALE_TMP_S:
-                        os.remove(p)
-                except FileNotFoundError:
-                    pass
+    for final in [MANIFEST] + [name(s) for s in shards for name in (shard_name, sidecar_name)]:
+        for p in glob.glob(os.path.join(glob.escape(out), f".{final}.*.tmp")):
+            parts = os.path.basename(p)[len(final) + 2:-len(".tmp")].rsplit(".", 1)
+            dead = len(parts) == 2 and parts[0] == host and parts[1].isdigit() and not _alive(int(parts[1]))
+            try:
+                if dead or time.time() - os.path.getmtime(p) > STALE_TMP_S:
+                    os.remove(p)
+            except FileNotFoundError:
+                pass
 
 
 def _alive(pid: int) -> bool:
@@ -256,14 +271,41 @@ class _HashingFile:
         self.f.flush()
 
 
-def _write_atomic(path, data: bytes) -> None:
+def _fault(point: str) -> None:
+    """The test hook of :data:`FAULT_ENV` (a no-op unless it is set)."""
+    want = os.environ.get(FAULT_ENV)
+    if not want:
+        return
+    name, _, n = want.partition(":")
+    if name not in FAULT_POINTS or not (n or "1").isdigit():
+        raise RuntimeError(f"${FAULT_ENV}: expected POINT:N with POINT one of {', '.join(FAULT_POINTS)}, got {want!r}")
+    if name == point:
+        _FAULT_COUNTS[point] = _FAULT_COUNTS.get(point, 0) + 1
+        if _FAULT_COUNTS[point] == int(n or 1):
+            os._exit(FAULT_EXIT)
+
+
+def _named(e: OSError, path) -> OSError:
+    """``e`` naming ``path`` where it names no file, or a temporary one (a failed write names none)."""
+    f = e.filename
+    if not isinstance(f, (str, bytes, os.PathLike)) or os.path.basename(os.fsdecode(f)).startswith("."):
+        e.filename, e.filename2 = os.fspath(path), None
+    return e
+
+
+def _write_atomic(path, data: bytes, what: str) -> None:
+    """Write ``data`` to ``path`` through a temporary file, flushed to disk, then renamed (``what``:
+    ``sidecar`` or ``manifest``, for the :func:`_fault` hook)."""
     tmp = _tmp_name(os.path.dirname(path), path)
     try:
         with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        _fault(f"{what}-tmp")
         os.replace(tmp, path)
+    except OSError as e:
+        raise _named(e, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -285,9 +327,10 @@ def _fsync_dir(path) -> None:
 def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, compress, advance) -> None:
     """Render shard ``s`` into a temporary file; sidecar, then rename: the tar appears only when complete."""
     import webdataset as wds
-    final = os.path.join(out, shard_name(s))
+    final, side_path = os.path.join(out, shard_name(s)), os.path.join(out, sidecar_name(s))
     tmp = _tmp_name(out, final)
     r = lay.samples(s)
+    placed = False
     try:
         with open(tmp, "wb") as raw:
             hf = _HashingFile(raw)
@@ -302,6 +345,7 @@ def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, c
                             pending.append(pool.submit(encode_sample, smp, compress))
                         while len(pending) > (RENDER_CHUNK if c0 + RENDER_CHUNK < r.stop else 0):
                             tw.write(pending.popleft().result())
+                            _fault("sample")
                             advance(1)
                             if _STOP["signal"] is not None:
                                 raise KeyboardInterrupt
@@ -309,11 +353,23 @@ def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, c
                     pool.shutdown(wait=True, cancel_futures=True)
             raw.flush()
             os.fsync(raw.fileno())
+        _fault("tar-synced")
         side = {"format": FORMAT, "run": run, "shard": s, "file": shard_name(s), "first": r.start,
                 "count": len(r), "bytes": hf.n, "sha256": hf.h.hexdigest()}
-        _write_atomic(os.path.join(out, sidecar_name(s)), _json_bytes(side))
+        _write_atomic(side_path, _json_bytes(side), "sidecar")
+        placed = True
+        _fault("sidecar-placed")
         os.replace(tmp, final)
+        placed = False
+        _fault("tar-placed")
         _fsync_dir(out)
+    except OSError as e:
+        if placed:  # the tar did not follow its sidecar: leave neither (after a crash here, resume redoes it)
+            try:
+                os.remove(side_path)
+            except OSError:
+                pass
+        raise _named(e, final)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -337,7 +393,7 @@ def _write_manifest_if_complete(out, lay: Layout, run, spec, compress) -> str | 
                        "json": "parameters (texrelief.data.render_samples 'params')"},
            "spec": spec_to_dict(spec), "shards": shards}
     path = os.path.join(out, MANIFEST)
-    _write_atomic(path, _json_bytes(man))
+    _write_atomic(path, _json_bytes(man), "manifest")
     _fsync_dir(out)
     return path
 
@@ -388,7 +444,7 @@ def _env_int(name):
 def _generate(args) -> int:
     import torch
 
-    from .cli import _device
+    from .cli import device_from_name
     if args.threads is not None and args.threads < 1:
         raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
     if args.batch is not None and args.batch < 1:
@@ -398,7 +454,7 @@ def _generate(args) -> int:
     device = args.device
     if device == "cuda" and _env_int("LOCAL_RANK") is not None:
         device = f"cuda:{_env_int('LOCAL_RANK')}"
-    device = _device(device)
+    device = device_from_name(device)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     elif device.type == "cpu":  # leave a core to the PNG / deflate thread: oversubscribed, torch's threads stall
