@@ -55,6 +55,8 @@ def run_views(benchmark, fn, views: int, threads: int, rounds: int = 5, **extra)
         return out
     call()  # warm-up (and compilation for the compiled variants)
     benchmark.pedantic(call, rounds=rounds, iterations=1, warmup_rounds=0)
+    if benchmark.stats is None:  # --benchmark-disable: the body ran once, nothing to record
+        return
     med = benchmark.stats.stats.median
     benchmark.extra_info.update(machine_info(threads))
     benchmark.extra_info.update(extra)
