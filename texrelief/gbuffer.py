@@ -105,16 +105,17 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     """
     b, h, w = len(cams), cams.height, cams.width
     dt = hf.y.dtype
-    index = (zbuf != EMPTY).nonzero()[:, 0]
+    vrc = (zbuf.view(b, h, w) != EMPTY).nonzero()  # (N, 3): view, row, column (no integer divisions)
+    view, r, c = vrc.unbind(1)
+    index = (view * h + r) * w + c
     key = zbuf[index]
-    view = index // (h * w)
     counts = torch.bincount(view, minlength=b).tolist()
     cams = cams.to(dtype=dt)
     right, up, back = cams.basis()
     ty = torch.tan(torch.deg2rad(cams.fov_y) / 2)
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
-    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, key, view, cams.eye, right, up, back, ty,
+    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(r, c, key, view, cams.eye, right, up, back, ty,
                                                     hf.y.reshape(-1), vn, hf.n, hf.y.shape[0] > 1, h, w,
                                                     float(dx), float(dy), derivatives)
     return Surface(index=index, view=view, counts=counts, tri_id=tid, depth=t, position=pos, uv=uv, normal=nrm,
@@ -122,21 +123,18 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
 
 
 @maybe_compiled
-def _surface(index, key, view, eye, right, up, back, ty, yf, vn, n: int, per_view: bool, h: int, w: int,
+def _surface(r, c, key, view, eye, right, up, back, ty, yf, vn, n: int, per_view: bool, h: int, w: int,
              dx: float = 0.0, dy: float = 0.0, derivatives: bool = False):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring)."""
     dt = yf.dtype
     tid = key & 0xFFFFFFFF
-    rc = index - view * (h * w)
-    r = rc // w
-    c = rc - r * w
     xn = (c.to(dt) + (0.5 + dx)) * (2.0 / w) - 1
     yn = 1 - (r.to(dt) + (0.5 + dy)) * (2.0 / h)
     # pixel ray, of unit length along the view axis
     ray = -back[view] + (xn * (ty * (w / h))[view])[:, None] * right[view] + (yn * ty[view])[:, None] * up[view]
     e = eye[view]
-    q = tid // 2
-    half1 = (tid - 2 * q) == 1
+    q = tid >> 1
+    half1 = (tid & 1) == 1
     i = q // n
     j = q - i * n
     m = view if per_view else torch.zeros_like(view)

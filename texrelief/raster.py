@@ -243,8 +243,9 @@ class _TriangleData:
 
 def _rasterize_dense(td: _TriangleData, bh: int, bw: int, h: int, w: int, zbuf: torch.Tensor) -> None:
     """Test every pixel of a ``bh x bw`` block at each triangle's box corner."""
-    pix, key = _dense_keys(td.e, td.thr, td.adet, td.tid, td.base, td.r0, td.c0, td.nr, td.nc, bh, bw, h, w)
-    zbuf.scatter_reduce_(0, pix, key, reduce="amin")
+    pix, key, inside = _dense_keys(td.e, td.thr, td.adet, td.tid, td.base, td.r0, td.c0, td.nr, td.nc, bh, bw, h, w)
+    sel = inside.nonzero()[:, 0]  # scatter only the covered candidates (a fraction of the padded blocks)
+    zbuf.scatter_reduce_(0, pix[sel], key[sel], reduce="amin")
 
 
 @maybe_compiled
@@ -270,9 +271,8 @@ def _dense_keys(e, thr, adet, tid, base, r0, c0, nr, nc, bh: int, bw: int, h: in
     depth = adet[:, None, None] / s
     inside = inside & (depth >= NEAR) & (depth <= FAR)
     key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | tid[:, None, None]
-    key = torch.where(inside, key, torch.full_like(key, EMPTY))
     pix = base[:, None, None] + rows[:, :, None] * w + cols[:, None, :]
-    return pix.reshape(-1), key.reshape(-1)
+    return pix.reshape(-1), key.reshape(-1), inside.reshape(-1)
 
 
 def _rasterize_large(td: _TriangleData, h: int, w: int, zbuf: torch.Tensor, candidate_chunk: int) -> None:
