@@ -142,8 +142,9 @@ def _setup(flat, h: int, w: int):
     shared edge has exactly negated coefficients, so exactly one of its two triangles takes
     the pixel. Triangles crossing the near plane get a provisional box (``crossing``).
     """
-    # in float64: on fine grids a float32 determinant can take the wrong sign and flip a sliver,
-    # leaving holes; rounding the coefficients back keeps their exact antisymmetry
+    # in float64, then rounded: float32 edge lines computed directly miss the shared vertex by a
+    # few ulps, and on fine grids a pixel centre now and then falls in the sliver between them (a
+    # hole); rounding the float64 coefficients keeps them exactly antisymmetric
     e, det = edge_functions(flat.double())
     e, det = e.to(flat.dtype), det.to(flat.dtype)
     sgn = torch.where(det < 0, -torch.ones_like(det), torch.ones_like(det))
