@@ -92,7 +92,7 @@ def test_not_json_names_the_file_and_position(tmp_path):
     with pytest.raises(SceneError, match=r"not a JSON scene file"):
         load_scene(p)
     p.write_text('{"grid": NaN}')
-    with pytest.raises(SceneError, match=r"non-finite number NaN"):
+    with pytest.raises(SceneError, match=r"s.json: grid: expected an integer, got float nan"):
         load_scene(p)
     with pytest.raises(SceneError, match=r"no such scene file"):
         load_scene(tmp_path / "missing.json")

@@ -81,11 +81,12 @@ def check_choice(value: Any, where: str, choices: Sequence[str]) -> str:
     return value
 
 
-def check_vec(value: Any, where: str, n: int = 3) -> tuple[float, ...]:
-    """A list of ``n`` finite numbers."""
+def check_vec(value: Any, where: str, n: int = 3, lo: float | None = None,
+              hi: float | None = None) -> tuple[float, ...]:
+    """A list of ``n`` finite numbers, each inside [lo, hi] when given."""
     if not isinstance(value, (list, tuple)) or len(value) != n:
         raise SceneError(f"{where}: expected a list of {n} numbers, got {value!r}")
-    return tuple(check_finite_number(x, f"{where}[{i}]") for i, x in enumerate(value))
+    return tuple(check_range(x, f"{where}[{i}]", lo, hi) for i, x in enumerate(value))
 
 
 def check_keys(d: Any, where: str, allowed: Iterable[str]) -> dict:

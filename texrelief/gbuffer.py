@@ -17,6 +17,7 @@ import torch
 from ._compile import maybe_compiled
 from .grid import Heightfield
 from .shading import normalize3
+from .cameras import NEAR
 from .raster import EMPTY
 
 
@@ -118,6 +119,14 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(r, c, key, view, cams.eye, right, up, back, ty,
                                                     hf.y.reshape(-1), vn, hf.n, hf.y.shape[0] > 1, h, w,
                                                     float(dx), float(dy), derivatives)
+    # A pixel whose ray lies in its triangle's plane (the eye exactly on the surface, the triangle seen
+    # edge-on) has no intersection: the plane solve gives t = 0, the eye itself, where the rasterizer's
+    # rounding had let a depth >= near through. OpenGL draws nothing there (zero area): drop it.
+    ok = t > 0.5 * NEAR
+    if not bool(ok.all()):
+        index, view, tid, t, pos, uv, bary, nrm = (x[ok] for x in (index, view, tid, t, pos, uv, bary, nrm))
+        dx_, dy_ = (None if x is None else x[ok] for x in (dx_, dy_))
+        counts = torch.bincount(view, minlength=b).tolist()
     return Surface(index=index, view=view, counts=counts, tri_id=tid, depth=t, position=pos, uv=uv, normal=nrm,
                    bary=bary, shape=(b, h, w), duv_dx=dx_, duv_dy=dy_)
 

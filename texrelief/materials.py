@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import struct
+import warnings
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
@@ -225,6 +226,26 @@ def _png_header(path: str, head: bytes):
     return w, h, depth, ctype
 
 
+def _png_check_chunks(path: str) -> None:
+    """Refuse a PNG whose chunks (up to the first IDAT) declare more bytes than the file holds.
+
+    OpenCV allocates an ancillary chunk's declared length before reading it: a 137-byte file whose
+    PLTE or tEXt chunk declares 0xE7000018 bytes made it allocate (and zero) 3.7 GiB.
+    """
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        pos = 8
+        while pos + 8 <= size:
+            f.seek(pos)
+            n, kind = struct.unpack(">I4s", f.read(8))
+            if n > 0x7FFFFFFF or pos + 12 + n > size:
+                raise MapError(f"{path}: truncated or corrupt PNG (chunk {kind.decode('latin-1')!r} declares "
+                               f"{n} bytes, the file has {max(0, size - pos - 12)} left)")
+            if kind in (b"IDAT", b"IEND"):
+                return
+            pos += 12 + n
+
+
 def read_image(path) -> np.ndarray:
     """Read an image file as float32 ``(H, W, C)`` in [0, 1], keeping 16 bits.
 
@@ -253,14 +274,24 @@ def read_image(path) -> np.ndarray:
             w, h, _, _ = _png_header(path, head)
             if w * h > MAX_PIXELS:
                 raise MapError(f"{path}: {w}x{h} pixels is above the limit of {MAX_PIXELS} pixels")
+            _png_check_chunks(path)
             import cv2
             arr = iio.imread(path, plugin="opencv", flags=cv2.IMREAD_UNCHANGED)
             if arr is None:
                 raise MapError(f"{path}: corrupt PNG")
         else:
             from PIL import Image
-            Image.MAX_IMAGE_PIXELS = MAX_PIXELS
-            with Image.open(path) as im:
+            old_limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, MAX_PIXELS  # Pillow's is process-wide
+            try:  # Pillow checks the declared size in open(): warns above MAX_PIXELS, raises above twice it
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                    im = Image.open(path)
+            except Image.DecompressionBombError:
+                raise MapError(f"{path}: declared size is above the limit of {MAX_PIXELS} pixels "
+                               "(decompression bomb?)") from None
+            finally:
+                Image.MAX_IMAGE_PIXELS = old_limit
+            with im:
                 if im.width * im.height > MAX_PIXELS:
                     raise MapError(f"{path}: {im.width}x{im.height} pixels is above the limit of {MAX_PIXELS} pixels")
                 if im.mode in ("CMYK", "YCbCr", "LAB", "HSV"):

@@ -107,7 +107,8 @@ class RenderResult:
         uv: ``(B, 2, H, W)`` texture coordinates used to fetch the maps (uv'); 0 where not drawn.
         albedo: ``(B, 3, H, W)`` albedo fetched at uv; 0 where not drawn.
         ao: ``(B, H, W)`` ambient occlusion used on the ambient term (1 when AO is off); 0 where not drawn.
-        gbuffer: the raw :class:`~texrelief.gbuffer.GBuffer` (before parallax), channels-last.
+        gbuffer: the raw :class:`~texrelief.gbuffer.GBuffer` (before parallax), channels-last
+            (with ``samples > 1``: that of the first sample).
         coverage: ``(B, H, W)`` fraction of the pixel's samples that are drawn (``mask`` as 0 / 1
             with one sample per pixel; with ``samples > 1`` the float buffers are the mean over
             the drawn samples, rgb the mean over all).
@@ -283,8 +284,10 @@ def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, kee
     if len(offs) == 1:
         return _render_chunk(scene, prep, cams, sl, keep_gbuffer)
     acc = None
-    for dx, dy in offs:
-        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, False)
+    gb = None
+    for k, (dx, dy) in enumerate(offs):
+        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, keep_gbuffer and k == 0)
+        gb = r.gbuffer if k == 0 else gb
         m = r.mask.to(r.rgb.dtype)
         cur = {"rgb": r.rgb, "cov": m, "depth": r.depth, "ao": r.ao,
                **{f: getattr(r, f) for f in ("position", "normal", "uv", "albedo")}}  # zero where not drawn
@@ -296,7 +299,8 @@ def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, kee
     normal = torch.where(cov[:, None] > 0, normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-30), normal)
     return RenderResult(rgb=acc["rgb"] / n, mask=cov > 0, depth=acc["depth"] / drawn,
                         position=acc["position"] / drawn[:, None], normal=normal, uv=acc["uv"] / drawn[:, None],
-                        albedo=acc["albedo"] / drawn[:, None], ao=acc["ao"] / drawn, coverage=cov / n)
+                        albedo=acc["albedo"] / drawn[:, None], ao=acc["ao"] / drawn, coverage=cov / n,
+                        gbuffer=gb)
 
 
 def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool) -> RenderResult:

@@ -22,6 +22,12 @@ from .shading import NORMAL_MODES
 
 PHONG_MODELS = ("phong", "blinn")
 FILTERS = ("bilinear", "trilinear", "anisotropic")
+#: Largest magnitude of a scene number (height_scale, Phong constants, positions, directions, colours):
+#: far beyond any useful scene (the square is 2 wide, the far plane at 100), small enough that products
+#: of two of them stay finite in float32 (1e300 became inf and then NaN: 0 * inf).
+MAX_MAGNITUDE = 1e6
+#: Shortest accepted directional-light direction (shorter ones vanish in float32).
+MIN_DIRECTION = 1e-6
 LIGHT_TYPES = ("point", "directional")
 
 
@@ -109,32 +115,32 @@ class Scene:
 
     def __post_init__(self):
         check_int(self.grid, "grid", lo=1, hi=1 << 15)
-        check_range(self.height_scale, "height_scale", 0)
+        check_range(self.height_scale, "height_scale", 0, MAX_MAGNITUDE)
         check_choice(self.normal, "normal", NORMAL_MODES)
         check_choice(self.parallax.mode, "parallax.mode", PARALLAX_MODES)
         check_int(self.parallax.layers, "parallax.layers", lo=1, hi=4096)
         if self.displace and self.parallax.mode != "none":
             raise SceneError(f"displace: true cannot be combined with parallax.mode '{self.parallax.mode}' "
                              "(parallax works on the flat surface; set displace to false or parallax.mode to none)")
-        check_range(self.phong.ka, "phong.ka", 0)
-        check_range(self.phong.kd, "phong.kd", 0)
-        check_range(self.phong.ks, "phong.ks", 0)
-        check_range(self.phong.shininess, "phong.shininess", 0)
+        check_range(self.phong.ka, "phong.ka", 0, MAX_MAGNITUDE)
+        check_range(self.phong.kd, "phong.kd", 0, MAX_MAGNITUDE)
+        check_range(self.phong.ks, "phong.ks", 0, MAX_MAGNITUDE)
+        check_range(self.phong.shininess, "phong.shininess", 0, MAX_MAGNITUDE)
         check_choice(self.phong.model, "phong.model", PHONG_MODELS)
         if not self.lights:
             raise SceneError("lights: expected at least one light")
         for i, lt in enumerate(self.lights):
             check_choice(lt.type, f"lights[{i}].type", LIGHT_TYPES)
-            check_vec(list(lt.color), f"lights[{i}].color")
-            check_vec(list(lt.position), f"lights[{i}].position")
-            d = check_vec(list(lt.direction), f"lights[{i}].direction")
-            if lt.type == "directional" and not any(d):
-                raise SceneError(f"lights[{i}].direction: must not be zero")
-        check_vec(list(self.background), "image.background")
+            check_vec(list(lt.color), f"lights[{i}].color", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
+            check_vec(list(lt.position), f"lights[{i}].position", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
+            d = check_vec(list(lt.direction), f"lights[{i}].direction", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
+            if lt.type == "directional":
+                _check_direction(d, f"lights[{i}].direction")
+        check_vec(list(self.background), "image.background", lo=0, hi=1)
         check_samples(self.samples)
         check_choice(self.filtering, "filtering", FILTERS)
         check_int(self.shadows.layers, "shadows.layers", lo=1, hi=4096)
-        check_range(self.shadows.softness, "shadows.softness", 0)
+        check_range(self.shadows.softness, "shadows.softness", 0, MAX_MAGNITUDE)
 
     @property
     def displaced(self) -> bool:
@@ -173,11 +179,13 @@ def load_scene(path, device=None, dtype=torch.float32, material: Material | None
         raise SceneError(f"{path}: cannot be read ({e.strerror})") from None
     try:
         text = raw.decode("utf-8")
-        d = json.loads(text, parse_constant=_reject_constant)
+        d = json.loads(text)  # NaN / Infinity are read as floats: the checks below refuse them naming the key
     except UnicodeDecodeError as e:
         raise SceneError(f"{path}: not a JSON scene file (not UTF-8 text at byte {e.start})") from None
     except json.JSONDecodeError as e:
         raise SceneError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
+    except RecursionError:
+        raise SceneError(f"{path}: not a scene file (JSON nested too deeply)") from None
     except ValueError as e:
         raise SceneError(f"{path}: {e}") from None
     try:
@@ -185,10 +193,6 @@ def load_scene(path, device=None, dtype=torch.float32, material: Material | None
                                material=material)
     except TexreliefError as e:
         raise type(e)(f"{path}: {e}") from None
-
-
-def _reject_constant(name):
-    raise ValueError(f"non-finite number {name} is not allowed")
 
 
 def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, material: Material | None = None):
@@ -204,7 +208,7 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
     check_keys(d, "", TOP_KEYS)
     base_dir = base_dir or os.getcwd()
     grid = check_int(d.get("grid", 100), "grid", lo=1, hi=1 << 15)
-    height_scale = check_range(d.get("height_scale", 0.2), "height_scale", 0)
+    height_scale = check_range(d.get("height_scale", 0.2), "height_scale", 0, MAX_MAGNITUDE)
     if material is None:
         material = material_from_dict(d.get("material", {}), base_dir, device, dtype, height_scale)
     displace = d.get("displace", None)
@@ -225,20 +229,21 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
     else:
         lights = (_light(d.get("light", {}), "light", allow_type=False),)
     ph = check_keys(d.get("phong", {}), "phong", ("ka", "kd", "ks", "shininess", "model"))
-    phong = Phong(ka=check_range(ph.get("ka", 0.2), "phong.ka", 0), kd=check_range(ph.get("kd", 0.8), "phong.kd", 0),
-                  ks=check_range(ph.get("ks", 0.6), "phong.ks", 0),
-                  shininess=check_range(ph.get("shininess", 256), "phong.shininess", 0),
+    phong = Phong(ka=check_range(ph.get("ka", 0.2), "phong.ka", 0, MAX_MAGNITUDE),
+                  kd=check_range(ph.get("kd", 0.8), "phong.kd", 0, MAX_MAGNITUDE),
+                  ks=check_range(ph.get("ks", 0.6), "phong.ks", 0, MAX_MAGNITUDE),
+                  shininess=check_range(ph.get("shininess", 256), "phong.shininess", 0, MAX_MAGNITUDE),
                   model=check_choice(ph.get("model", "phong"), "phong.model", PHONG_MODELS))
     im = check_keys(d.get("image", {}), "image", IMAGE_KEYS)
     width = check_int(im.get("width", 256), "image.width", lo=1, hi=1 << 15)
     height = check_int(im.get("height", 256), "image.height", lo=1, hi=1 << 15)
-    background = check_vec(im.get("background", [0, 0, 0]), "image.background")
+    background = check_vec(im.get("background", [0, 0, 0]), "image.background", lo=0, hi=1)
     samples = check_samples(im.get("samples", 1))
     filtering = check_choice(d.get("filtering", "bilinear"), "filtering", FILTERS)
     sh = check_keys(d.get("shadows", {}), "shadows", ("enabled", "layers", "softness"))
     shadows = Shadows(enabled=check_bool(sh.get("enabled", False), "shadows.enabled"),
                       layers=check_int(sh.get("layers", 32), "shadows.layers", lo=1, hi=4096),
-                      softness=check_range(sh.get("softness", 1.0), "shadows.softness", 0))
+                      softness=check_range(sh.get("softness", 1.0), "shadows.softness", 0, MAX_MAGNITUDE))
     scene = Scene(material=material, grid=grid, height_scale=height_scale, displace=displace, normal=normal, ao=ao,
                   parallax=parallax, lights=lights, phong=phong, background=background, samples=samples,
                   filtering=filtering, shadows=shadows)
@@ -249,16 +254,29 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
     for i, c in enumerate(cams):
         where = f"cameras[{i}]"
         check_keys(c, where, CAMERA_KEYS)
-        eyes.append(check_vec(c.get("eye", [0, 1.5, 2.0]), f"{where}.eye"))  # every key optional (SCENE.md)
-        targets.append(check_vec(c.get("target", [0, 0, 0]), f"{where}.target"))
-        ups.append(check_vec(c.get("up", [0, 1, 0]), f"{where}.up"))
+        eyes.append(_vec(c.get("eye", [0, 1.5, 2.0]), f"{where}.eye"))  # every key optional (SCENE.md)
+        targets.append(_vec(c.get("target", [0, 0, 0]), f"{where}.target"))
+        ups.append(_vec(c.get("up", [0, 1, 0]), f"{where}.up"))
         fovs.append(check_range(c.get("fov_y", 45), f"{where}.fov_y", 0, 180, lo_open=True, hi_open=True))
         _check_view(eyes[-1], targets[-1], ups[-1], where)
-    cameras = Cameras.look_at(eyes, targets, ups, fovs, width, height, device=device, dtype=dtype)
+    try:  # what is valid in float64 may not be after rounding to dtype (fov_y 179.9999999 -> 180 in float32)
+        cameras = Cameras.look_at(eyes, targets, ups, fovs, width, height, device=device, dtype=dtype)
+    except TexreliefError as e:
+        raise SceneError(f"cameras: {e} (in {str(dtype).replace('torch.', '')})") from None
     if material.batch_size not in (1, len(cameras)):
         raise SceneError(f"material has {material.batch_size} elements but cameras has {len(cameras)} views "
                          f"(expected 1 or {len(cameras)})")
     return scene, cameras
+
+
+def _vec(value, where):
+    """A point, direction or colour of the scene: 3 finite numbers of magnitude at most MAX_MAGNITUDE."""
+    return check_vec(value, where, lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
+
+
+def _check_direction(d, where):
+    if sum(x * x for x in d) ** 0.5 < MIN_DIRECTION:
+        raise SceneError(f"{where}: must not be zero (length below {MIN_DIRECTION}), got {list(d)}")
 
 
 def _check_view(eye, target, up, where):
@@ -276,18 +294,17 @@ def _light(x, where, allow_type):
     keys = ("type", "position", "direction", "color") if allow_type else ("position", "color")
     check_keys(x, where, keys)
     kind = check_choice(x.get("type", "point"), f"{where}.type", LIGHT_TYPES)
-    color = check_vec(x.get("color", [1, 1, 1]), f"{where}.color")
+    color = _vec(x.get("color", [1, 1, 1]), f"{where}.color")
     if kind == "point":
         if "direction" in x:
             raise SceneError(f"{where}.direction: a point light takes a position, not a direction")
-        return Light(position=check_vec(x.get("position", [0, 2, 0]), f"{where}.position"), color=color)
+        return Light(position=_vec(x.get("position", [0, 2, 0]), f"{where}.position"), color=color)
     if "position" in x:
         raise SceneError(f"{where}.position: a directional light takes a direction, not a position")
     if "direction" not in x:
         raise SceneError(f"{where}.direction: missing (a directional light needs its direction)")
-    dvec = check_vec(x["direction"], f"{where}.direction")
-    if not any(dvec):
-        raise SceneError(f"{where}.direction: must not be zero")
+    dvec = _vec(x["direction"], f"{where}.direction")
+    _check_direction(dvec, f"{where}.direction")
     return Light(type="directional", direction=dvec, color=color)
 
 

@@ -154,7 +154,7 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
         under = under | hit
         weighted = pen * inv_scale * (1 - k / nf)
         worst = torch.where(hit, torch.maximum(worst, weighted), worst)
-    if float(softness) == 0:
+    if float(softness) < torch.finfo(dt).tiny:  # 0, or so small that it is 0 in dt (worst / 0 gave NaN): hard
         vis = (~under).to(dt)
     else:
         vis = (1 - worst / float(softness)).clamp(0, 1)
