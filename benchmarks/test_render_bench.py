@@ -9,7 +9,6 @@ their own in the same run, so compare their medians.
 import os
 
 import pytest
-import torch
 
 from conftest import DEVICE, run_views
 from texrelief import Cameras, Material, Parallax, Scene, render

@@ -152,7 +152,6 @@ def test_several_lights_add_up_and_directional_lights():
     assert torch.allclose(both.rgb[m], (ra.rgb + rd.rgb - amb)[m], atol=1e-12)
     # a directional light has the same n . u_L everywhere on the flat surface: diffuse is constant
     flat_d = render(Scene(material=mat, grid=2, phong=Phong(ka=0, kd=1, ks=0), lights=(d,)), cams)
-    vals = flat_d.rgb[m]
     l = torch.nn.functional.normalize(torch.tensor([0.3, 1.0, -0.1], dtype=F64), dim=0)
     want = 0.3 * l[1] * torch.tensor([0.2, 0.3, 0.4], dtype=F64)
     got = flat_d.rgb.permute(0, 2, 3, 1)[flat_d.mask]

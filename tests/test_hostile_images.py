@@ -456,7 +456,6 @@ def test_damaged_image_loads_or_is_refused_naming_the_file(tmp_path_factory, kin
 def test_png_chunk_declaring_a_huge_length_is_refused_without_allocating_it(tmp_path, chunk):
     """A 100-byte PNG whose chunk before IDAT declares 1 GiB: OpenCV allocated (and zeroed) the declared
     length before finding the file too short (0xE7000018 bytes: 3.7 GiB and seconds, for 137 bytes)."""
-    import resource
     ihdr = struct.pack(">IIBBBBB", 4, 4, 8, 3 if chunk == b"PLTE" else 0, 0, 0, 0)
     data = (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + struct.pack(">I", 1 << 30) + chunk + b"\x00" * 12
             + _chunk(b"IDAT", zlib.compress(b"\x00" * 20)) + _chunk(b"IEND", b""))

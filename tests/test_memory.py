@@ -41,7 +41,6 @@ def test_refusal_says_what_to_lower():
 def test_a_4000_grid_renders_in_bounded_memory():
     """32M triangles streamed in row blocks: the working set stays far below the grid's size as a mesh
     (which would be ~1.5 GB of float32 corner coordinates alone)."""
-    import resource
     scene = Scene(material=Material.preset("stones", size=64), grid=4000)
     cams = Cameras.orbit(1, width=64, height=48)
     with open("/proc/self/clear_refs", "w") as f:
@@ -51,7 +50,6 @@ def test_a_4000_grid_renders_in_bounded_memory():
     peak = _status("VmHWM:") - base
     assert res.mask.any()
     assert peak < 600 << 20, f"peak {peak / 2**20:.0f} MiB"
-    del resource
 
 
 def _status(key):

@@ -1,7 +1,6 @@
 """The rasterizer against brute-force truth: coverage, watertightness, perspective, depth order."""
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -187,7 +186,6 @@ def test_batch_of_views_equals_views_one_by_one(device):
 @pytest.mark.parametrize("chunk", [7, 1000, 1 << 20])
 def test_candidate_chunking_does_not_change_the_result(chunk, device):
     from texrelief.raster import new_zbuffer, rasterize_clip, resolve
-    cams = Cameras.look_at((0.2, 1.0, 1.5), (0, 0, 0), fov_y=70, width=50, height=40, device=device)
     g = torch.Generator().manual_seed(2)
     tri = (torch.rand(1, 40, 3, 3, generator=g) * 2 - 1).to(device)
     tri[..., 2] = tri[..., 2].abs() + 0.5  # w > 0

@@ -16,12 +16,12 @@ from .cameras import Cameras
 from .gbuffer import GBuffer, Surface, grid_surface
 from .grid import Heightfield, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
-from .raster import rasterize_grid
 from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
+from .raster import rasterize_grid
 from .sampling import PaddedMap, PointSampler, prepare
-from .shadows import shadow_factor, tangent_light
 from .scene import Scene
 from .shading import decode_normal, phong, shading_normal
+from .shadows import shadow_factor, tangent_light
 
 #: most trilinear taps along a footprint with ``filtering: anisotropic`` (as a 8x anisotropic filter)
 ANISOTROPY = 8
@@ -140,7 +140,8 @@ class RenderResult:
 
 @contextlib.contextmanager
 def _flush_denormals():
-    old = torch.get_num_threads()  # noqa: F841 - documents that nothing else is changed
+    """Flush denormals to zero during the render (5-25x slow paths on CPUs), then turn it off again
+    (torch has no getter for the previous state; it is off unless a program turned it on)."""
     prev = torch.set_flush_denormal(True)
     try:
         yield
