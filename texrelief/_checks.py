@@ -7,7 +7,9 @@ got, e.g. ``render(): cameras has 3 views but material has 2 (expected 1 or 3)``
 """
 from __future__ import annotations
 
+import json
 import math
+import os
 from typing import Any, Iterable, Sequence
 
 
@@ -109,3 +111,31 @@ def broadcast_count(name_a: str, n_a: int, name_b: str, n_b: int, where: str) ->
         return n_b
     raise TexreliefError(f"{where}: {name_a} has {n_a} views but {name_b} has {n_b} "
                          f"(expected 1 or {max(n_a, n_b)})")
+
+
+def read_json(path, what: str = "scene file") -> Any:
+    """A JSON file's value; errors (:class:`SceneError`) name the file and say what is wrong.
+
+    NaN and Infinity are read as floats, so that the checks of the keys refuse
+    them naming the key (``grid: expected an integer, got float nan``).
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise SceneError(f"{path}: is a folder, not a {what}") from None
+    except OSError as e:
+        raise SceneError(f"{path}: cannot be read ({e.strerror})") from None
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{path}: not a JSON {what} (not UTF-8 text at byte {e.start})") from None
+    except json.JSONDecodeError as e:
+        raise SceneError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
+    except RecursionError:
+        raise SceneError(f"{path}: not a {what} (JSON nested too deeply)") from None
+    except ValueError as e:
+        raise SceneError(f"{path}: {e}") from None

@@ -6,7 +6,6 @@ and says what was expected and what was got.
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from typing import Any
@@ -14,7 +13,7 @@ from typing import Any
 import torch
 
 from ._checks import (SceneError, TexreliefError, check_bool, check_choice, check_int, check_keys, check_range,
-                      check_vec)
+                      check_vec, read_json)
 from .cameras import Cameras
 from .materials import Material
 from .parallax import MODES as PARALLAX_MODES
@@ -168,26 +167,7 @@ def check_samples(v) -> int:
 def load_scene(path, device=None, dtype=torch.float32, material: Material | None = None):
     """Read a SCENE.md scene file -> ``(Scene, Cameras)``; errors name the file and key."""
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-    except FileNotFoundError:
-        raise SceneError(f"{path}: no such scene file") from None
-    except IsADirectoryError:
-        raise SceneError(f"{path}: is a folder, not a scene file") from None
-    except OSError as e:
-        raise SceneError(f"{path}: cannot be read ({e.strerror})") from None
-    try:
-        text = raw.decode("utf-8")
-        d = json.loads(text)  # NaN / Infinity are read as floats: the checks below refuse them naming the key
-    except UnicodeDecodeError as e:
-        raise SceneError(f"{path}: not a JSON scene file (not UTF-8 text at byte {e.start})") from None
-    except json.JSONDecodeError as e:
-        raise SceneError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
-    except RecursionError:
-        raise SceneError(f"{path}: not a scene file (JSON nested too deeply)") from None
-    except ValueError as e:
-        raise SceneError(f"{path}: {e}") from None
+    d = read_json(path, "scene file")
     try:
         return scene_from_dict(d, base_dir=os.path.dirname(os.path.abspath(path)), device=device, dtype=dtype,
                                material=material)

@@ -14,13 +14,13 @@ Example:
 """
 from __future__ import annotations
 
-import json
 import os
 import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from ._checks import SceneError, TexreliefError, check_bool, check_choice, check_int, check_keys, check_range, check_vec
+from ._checks import (SceneError, TexreliefError, check_bool, check_choice, check_int, check_keys, check_range, check_vec,
+                      read_json)
 from .materials import Material
 from .parallax import MODES as PARALLAX_MODES
 from .scene import Phong, scene_from_dict
@@ -106,32 +106,6 @@ class Spec:
 def default_spec() -> Spec:
     """The built-in spec, ``Spec()`` (:data:`DEFAULT_SPEC`)."""
     return Spec()
-
-
-def read_json(path, what: str = "scene file") -> Any:
-    """A JSON file's value; errors (:class:`SceneError`) name the file and say what is wrong."""
-    path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-    except FileNotFoundError:
-        raise SceneError(f"{path}: no such {what}") from None
-    except IsADirectoryError:
-        raise SceneError(f"{path}: is a folder, not a {what}") from None
-    except OSError as e:
-        raise SceneError(f"{path}: cannot be read ({e.strerror})") from None
-    try:
-        return json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
-    except UnicodeDecodeError as e:
-        raise SceneError(f"{path}: not a JSON {what} (not UTF-8 text at byte {e.start})") from None
-    except json.JSONDecodeError as e:
-        raise SceneError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
-    except ValueError as e:
-        raise SceneError(f"{path}: {e}") from None
-
-
-def _reject_constant(name):
-    raise ValueError(f"non-finite number {name} is not allowed")
 
 
 def load_spec(path) -> Spec:
