@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# The prepared CUDA check (issue 3, target 7): run it on a machine with a GPU, e.g. through the
+# workplace's device tool from the repository root:  bash benchmarks/gpu_check.sh
+# It prints views/s of the standard cases (targets 1-3) eager and compiled, then runs the core tests
+# on CUDA. Everything it prints also goes to ${OUT:-.}/gpu_check.log. Budget: about 5 minutes.
+set -uo pipefail
+LOG="${OUT:-.}/gpu_check.log"
+{
+  python3 -m pip install -q --no-deps -e . 2>/dev/null || python3 -m pip install -q -e .
+  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+  python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda, torch.cuda.get_device_name(0))"
+  timeout 240 python3 -m texrelief bench --device cuda --rounds 10
+  timeout 300 python3 -m texrelief bench --device cuda --rounds 10 --compile
+  timeout 240 python3 -m pytest -q -x tests/test_raster.py tests/test_render.py tests/test_against_reference.py \
+      tests/test_antialias.py tests/test_beyond.py --device cuda
+} 2>&1 | tee "$LOG"
