@@ -19,6 +19,16 @@ NEAR = 0.01
 FAR = 100.0
 
 
+def pixel_centre_ndc(cols: torch.Tensor, rows: torch.Tensor, w: int, h: int, dtype, dx: float = 0.0,
+                     dy: float = 0.0):
+    """NDC of pixel sample points (SCENE.md): x = 2 (c + 0.5 + dx) / W - 1, y = 1 - 2 (r + 0.5 + dy) / H.
+
+    The rasterizer tests every candidate through this one expression, so a pixel's value is
+    bit-identical whichever path tests it (a condition of watertightness).
+    """
+    return (cols.to(dtype) + (0.5 + dx)) * (2.0 / w) - 1, 1 - (rows.to(dtype) + (0.5 + dy)) * (2.0 / h)
+
+
 @dataclass(frozen=True)
 class Cameras:
     """B look-at cameras with a shared image size.
@@ -246,10 +256,8 @@ class Cameras:
     def pixel_ndc(self, device=None, dtype=None):
         """NDC of the pixel centres: ``x (W,)`` and ``y (H,)`` (SCENE.md)."""
         device = device or self.device
-        dtype = dtype or self.dtype
-        x = (torch.arange(self.width, device=device, dtype=dtype) + 0.5) * (2.0 / self.width) - 1
-        y = 1 - (torch.arange(self.height, device=device, dtype=dtype) + 0.5) * (2.0 / self.height)
-        return x, y
+        return pixel_centre_ndc(torch.arange(self.width, device=device), torch.arange(self.height, device=device),
+                                self.width, self.height, dtype or self.dtype)
 
     def to_dict(self, i: int) -> dict:
         """View ``i`` as a scene-file camera entry."""

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import torch
 
 from ._compile import maybe_compiled
+from .cameras import NEAR, pixel_centre_ndc
 from .grid import Heightfield
 from .shading import normalize3
-from .cameras import NEAR
 from .raster import EMPTY
 
 
@@ -137,8 +137,7 @@ def _surface(r, c, key, view, eye, right, up, back, ty, yf, vn, n: int, per_view
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring)."""
     dt = yf.dtype
     tid = key & 0xFFFFFFFF
-    xn = (c.to(dt) + (0.5 + dx)) * (2.0 / w) - 1
-    yn = 1 - (r.to(dt) + (0.5 + dy)) * (2.0 / h)
+    xn, yn = pixel_centre_ndc(c, r, w, h, dt, dx, dy)
     # pixel ray, of unit length along the view axis
     ray = -back[view] + (xn * (ty * (w / h))[view])[:, None] * right[view] + (yn * ty[view])[:, None] * up[view]
     e = eye[view]

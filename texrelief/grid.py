@@ -127,17 +127,3 @@ def lattice_clip(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int) -> torch
     cz = rows[:, :, 2, None, None] * z[None, None, :, None] + rows[:, :, 3, None, None]
     clip = cx + cz + rows[:, :, 1, None, None] * y[:, None]  # (B, 3, R+1, n+1)
     return clip.permute(0, 2, 3, 1)
-
-
-def block_triangles_clip(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
-    """Clip-space (x, y, w) of the triangles of quad rows ``[r0, r1)`` for each view.
-
-    Returns:
-        ``(B, 2 (r1 - r0) n, 3, 3)``, triangle ``2 ((i - r0) n + j) + half``.
-    """
-    clip = lattice_clip(hf, mats, r0, r1)
-    v00, v01, v10, v11 = clip[:, :-1, :-1], clip[:, :-1, 1:], clip[:, 1:, :-1], clip[:, 1:, 1:]
-    t0 = torch.stack([v00, v01, v10], -2)
-    t1 = torch.stack([v01, v11, v10], -2)
-    tri = torch.stack([t0, t1], -3)  # (B, R, n, 2, 3, 3)
-    return tri.reshape(tri.shape[0], -1, 3, 3)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from ._compile import maybe_compiled
-from .cameras import FAR, NEAR
+from .cameras import FAR, NEAR, pixel_centre_ndc
 from .grid import Heightfield, lattice_clip
 
 EMPTY = torch.iinfo(torch.int64).max
@@ -249,29 +249,43 @@ def _rasterize_dense(td: _TriangleData, bh: int, bw: int, h: int, w: int, zbuf: 
     zbuf.scatter_reduce_(0, pix[sel], key[sel], reduce="amin")
 
 
+def _cover_keys(e, thr, adet, tid, px, py):
+    """Coverage and z-buffer keys of candidate pixels (all arguments broadcast together).
+
+    ``e (..., 3, 3)`` sign-normalised edge functions, ``thr (..., 3)`` tie thresholds,
+    ``adet``, ``tid`` per triangle; ``px``, ``py`` the candidates' NDC. A pixel is covered
+    when every ``b_k > thr_k``, it lies in front (``sum b > 0``) and its depth
+    ``|det| / sum b`` is inside [near, far]. Returns ``(inside, key)``.
+    """
+    inside = None
+    s = None
+    for k in range(3):
+        bk = e[..., k, 0] * px + e[..., k, 1] * py + e[..., k, 2]
+        ins = bk > thr[..., k]
+        inside = ins if inside is None else inside & ins
+        s = bk if s is None else s + bk
+    inside = inside & (s > 0)
+    depth = adet / s
+    inside = inside & (depth >= NEAR) & (depth <= FAR)
+    key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | tid
+    return inside, key
+
+
 @maybe_compiled
 def _dense_keys(e, thr, adet, tid, base, r0, c0, nr, nc, bh: int, bw: int, h: int, w: int):
-    """Pixel indices and z-buffer keys (EMPTY where not covered) of the dense blocks, flattened."""
+    """Pixel indices, z-buffer keys and coverage of the dense blocks, flattened."""
     dev = e.device
-    dt = e.dtype
     dc = torch.arange(bw, device=dev)
     dr = torch.arange(bh, device=dev)
     ok_c = dc < nc[:, None]  # (K, bw)
     ok_r = dr < nr[:, None]  # (K, bh)
     cols = torch.where(ok_c, c0[:, None] + dc, c0[:, None])
     rows = torch.where(ok_r, r0[:, None] + dr, r0[:, None])
-    px = (cols.to(dt) + 0.5) * (2.0 / w) - 1
-    py = 1 - (rows.to(dt) + 0.5) * (2.0 / h)
-    inside = ok_r[:, :, None] & ok_c[:, None, :]
-    s = None
-    for k in range(3):
-        bk = e[:, k, 0, None, None] * px[:, None, :] + e[:, k, 1, None, None] * py[:, :, None] + e[:, k, 2, None, None]
-        inside = inside & (bk > thr[:, k, None, None])
-        s = bk if s is None else s + bk
-    inside = inside & (s > 0)
-    depth = adet[:, None, None] / s
-    inside = inside & (depth >= NEAR) & (depth <= FAR)
-    key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | tid[:, None, None]
+    px, py = pixel_centre_ndc(cols, rows, w, h, e.dtype)
+    # per-triangle values as (K, 1, 1, ...) against candidates (K, bh, bw)
+    inside, key = _cover_keys(e[:, None, None], thr[:, None, None], adet[:, None, None], tid[:, None, None],
+                              px[:, None, :], py[:, :, None])
+    inside = inside & ok_r[:, :, None] & ok_c[:, None, :]
     pix = base[:, None, None] + rows[:, :, None] * w + cols[:, None, :]
     return pix.reshape(-1), key.reshape(-1), inside.reshape(-1)
 
@@ -295,24 +309,10 @@ def _rasterize_large(td: _TriangleData, h: int, w: int, zbuf: torch.Tensor, cand
         dr = off // ncol
         rows = td.r0[k] + dr
         cols = td.c0[k] + (off - dr * ncol)
-        dt = td.e.dtype
-        px = (cols.to(dt) + 0.5) * (2.0 / w) - 1
-        py = 1 - (rows.to(dt) + 0.5) * (2.0 / h)
-        e = td.e[k]
-        thr = td.thr[k]
-        inside = None
-        s = None
-        for j in range(3):
-            bj = e[:, j, 0] * px + e[:, j, 1] * py + e[:, j, 2]
-            ins = bj > thr[:, j]
-            inside = ins if inside is None else inside & ins
-            s = bj if s is None else s + bj
-        inside &= s > 0
-        depth = td.adet[k] / s
-        inside &= (depth >= NEAR) & (depth <= FAR)
-        key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | td.tid[k]
-        key = torch.where(inside, key, torch.full_like(key, EMPTY))
-        zbuf.scatter_reduce_(0, td.base[k] + rows * w + cols, key, reduce="amin")
+        px, py = pixel_centre_ndc(cols, rows, w, h, td.e.dtype)
+        inside, key = _cover_keys(td.e[k], td.thr[k], td.adet[k], td.tid[k], px, py)
+        sel = inside.nonzero()[:, 0]
+        zbuf.scatter_reduce_(0, (td.base[k] + rows * w + cols)[sel], key[sel], reduce="amin")
 
 
 #: triangle-views projected at once by :func:`rasterize_grid`
@@ -360,32 +360,23 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLE
 
 @maybe_compiled
 def _grid_keep(clip: torch.Tensor, h: int, w: int) -> torch.Tensor:
-    """``(B, R, n, 2)`` bool: the triangle may cover a pixel centre (its box holds one, or it
-    crosses the near plane and is left to the exact test)."""
+    """``(B, R, n, 2)`` bool: the triangle may cover a pixel centre (its box holds one, by the
+    same :func:`_pixel_box` the set-up uses, or it crosses the near plane and is left to the
+    exact test)."""
     x, y, ww = clip.unbind(-1)
     front = ww >= NEAR
     ws = torch.where(front, ww, torch.ones_like(ww))
-    cx = (x / ws + 1) * (w / 2) - 0.5  # continuous column of the projected vertex
-    ry = (1 - y / ws) * (h / 2) - 0.5  # continuous row
-    eps = 1e-3
+    qx, qy = x / ws, y / ws
+    lattice = (slice(None, -1), slice(None, -1)), (slice(None, -1), slice(1, None)), \
+        (slice(1, None), slice(None, -1)), (slice(1, None), slice(1, None))
+    v00, v01, v10, v11 = [(qx[:, a, b], qy[:, a, b], front[:, a, b]) for a, b in lattice]
     keeps = []
-    corners = (((slice(None, -1), slice(None, -1)), (slice(None, -1), slice(1, None)), (slice(1, None), slice(None, -1))),
-               ((slice(None, -1), slice(1, None)), (slice(1, None), slice(1, None)), (slice(1, None), slice(None, -1))))
-    for tri in corners:
-        cs = [cx[:, a, b_] for a, b_ in tri]
-        rs = [ry[:, a, b_] for a, b_ in tri]
-        fs = [front[:, a, b_] for a, b_ in tri]
-        cmin = torch.minimum(torch.minimum(cs[0], cs[1]), cs[2])
-        cmax = torch.maximum(torch.maximum(cs[0], cs[1]), cs[2])
-        rmin = torch.minimum(torch.minimum(rs[0], rs[1]), rs[2])
-        rmax = torch.maximum(torch.maximum(rs[0], rs[1]), rs[2])
-        c0 = torch.ceil(cmin - eps).clamp(min=0)
-        c1 = torch.floor(cmax + eps).clamp(max=w - 1)
-        r0 = torch.ceil(rmin - eps).clamp(min=0)
-        r1 = torch.floor(rmax + eps).clamp(max=h - 1)
-        all_front = fs[0] & fs[1] & fs[2]
-        any_front = fs[0] | fs[1] | fs[2]
-        keeps.append(torch.where(all_front, (c1 >= c0) & (r1 >= r0), any_front))
+    for corners in ((v00, v01, v10), (v01, v11, v10)):  # the two triangles of each quad (see grid.py)
+        (x0, y0, f0), (x1, y1, f1), (x2, y2, f2) = corners
+        _, nr, _, nc = _pixel_box(torch.minimum(torch.minimum(x0, x1), x2), torch.maximum(torch.maximum(x0, x1), x2),
+                                  torch.minimum(torch.minimum(y0, y1), y2), torch.maximum(torch.maximum(y0, y1), y2),
+                                  h, w)
+        keeps.append(torch.where(f0 & f1 & f2, (nr > 0) & (nc > 0), f0 | f1 | f2))
     return torch.stack(keeps, -1)
 
 
@@ -441,8 +432,8 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, cameras, triangle_chunk:
     tid, mask = resolve(zbuf, b, h, w)
     safe = tid.clamp(min=0)
     tri = torch.gather(clip, 1, faces[safe.view(b, -1)].view(b, -1, 1).expand(-1, -1, 3)).view(b, h, w, 3, 3)
-    xs = (torch.arange(w, device=verts.device, dtype=verts.dtype) + 0.5) * (2.0 / w) - 1
-    ys = 1 - (torch.arange(h, device=verts.device, dtype=verts.dtype) + 0.5) * (2.0 / h)
+    xs, ys = pixel_centre_ndc(torch.arange(w, device=verts.device), torch.arange(h, device=verts.device), w, h,
+                              verts.dtype)
     lam, depth = barycentrics(tri, xs.view(1, 1, w).expand(b, h, w), ys.view(1, h, 1).expand(b, h, w))
     m = mask[..., None]
     return Fragments(tid, torch.where(m, lam, torch.zeros_like(lam)), torch.where(mask, depth, torch.zeros_like(depth)),

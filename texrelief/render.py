@@ -155,7 +155,6 @@ class _Prepared:
 
     def __init__(self, scene: Scene, device, dtype):
         mat = scene.material.to(device=device, dtype=dtype)
-        self.m = mat.batch_size
         self.flip_green = mat.flip_green
         self.height = prepare(mat.height)
         # maps fetched together at uv' are packed into one texture when their sizes agree
@@ -348,8 +347,7 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     tn = decode_normal(maps["normal"], prep.flip_green) if "normal" in maps else None
     n = shading_normal(scene.normal, surf.normal, tn)
     ph = scene.phong
-    lights = [(k, _per_pixel(v, surf.view), _per_pixel(c, surf.view)) for k, v, c in
-              (lt.as_shading() for lt in scene.lights)]
+    lights = [lt.as_shading() for lt in scene.lights]
     vis = None
     if scene.shadows.enabled:  # the relief's shadow on itself, one visibility per light
         h_at = scene.height_scale * height(uv)[:, 0]
@@ -360,12 +358,6 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     if ao is None:
         ao = torch.ones_like(albedo[:, :1])
     return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}
-
-
-def _per_pixel(v, view):
-    """A light vector/colour: ``(3,)`` as is, or ``(B, 3)`` per view -> ``(N, 3)``."""
-    t = torch.as_tensor(v)
-    return t[view] if t.dim() == 2 else v
 
 
 def _assemble(scene: Scene, surf: Surface, out: dict, gb) -> RenderResult:
