@@ -17,7 +17,7 @@ import torch
 from ._compile import maybe_compiled
 from .cameras import NEAR, pixel_centre_ndc
 from .grid import Heightfield
-from .shading import normalize3
+from .shading import normalize3, stack_last
 from .raster import EMPTY
 
 
@@ -93,6 +93,15 @@ class GBuffer:
                        normal=img(s.normal, 3), tri_id=img(s.tri_id, fill=-1), bary=img(s.bary, 3))
 
 
+def per_pixel(table: torch.Tensor, counts: list) -> torch.Tensor:
+    """``table (B, C)`` repeated over each view's pixels: ``(N, C)``, a view of planar storage.
+
+    The drawn pixels are sorted by view, so this is B contiguous runs (no per-pixel gather).
+    """
+    runs = [table[i, :, None].expand(-1, k) for i, k in enumerate(counts) if k]
+    return (torch.cat(runs, 1) if runs else table.new_zeros(table.shape[1], 0)).t()
+
+
 def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: torch.Tensor,
                  derivatives: bool = False) -> Surface:
     """The drawn pixels of the grid and their attributes.
@@ -103,22 +112,28 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
         cams: the B cameras the z-buffer was drawn for.
         zbuf: ``(B * H * W,)`` from :func:`texrelief.raster.rasterize_grid`.
         derivatives: also give the analytic uv derivatives per pixel step.
+
+    The ``(N, C)`` attributes are views of planar ``(C, N)`` storage (torch's CPU kernels
+    vectorise along the innermost dimension only; elementwise ops keep that layout).
     """
     b, h, w = len(cams), cams.height, cams.width
     dt = hf.y.dtype
     vrc = (zbuf.view(b, h, w) != EMPTY).nonzero()  # (N, 3): view, row, column (no integer divisions)
     view, r, c = vrc.unbind(1)
     index = (view * h + r) * w + c
-    key = zbuf[index]
+    key = zbuf.index_select(0, index)
     counts = torch.bincount(view, minlength=b).tolist()
     cams = cams.to(dtype=dt)
     right, up, back = cams.basis()
     ty = torch.tan(torch.deg2rad(cams.fov_y) / 2)
+    tx = ty * (w / h)
+    # per-view constants, one row each, repeated over the view's pixels (contiguous runs: no gather)
+    per_view = torch.cat([cams.eye, tx[:, None] * right, ty[:, None] * up, -back, tx[:, None], ty[:, None]], 1)
+    pv = per_pixel(per_view, counts).t()
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
-    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(r, c, key, view, cams.eye, right, up, back, ty,
-                                                    hf.y.reshape(-1), vn, hf.n, hf.y.shape[0] > 1, h, w,
-                                                    float(dx), float(dy), derivatives)
+    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(r, c, key, view, pv, hf.y.reshape(-1), vn, hf.n,
+                                                    hf.y.shape[0] > 1, h, w, float(dx), float(dy), derivatives)
     # A pixel whose ray lies in its triangle's plane (the eye exactly on the surface, the triangle seen
     # edge-on) has no intersection: the plane solve gives t = 0, the eye itself, where the rasterizer's
     # rounding had let a depth >= near through. OpenGL draws nothing there (zero area): drop it.
@@ -132,61 +147,67 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
 
 
 @maybe_compiled
-def _surface(r, c, key, view, eye, right, up, back, ty, yf, vn, n: int, per_view: bool, h: int, w: int,
+def _surface(r, c, key, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
              dx: float = 0.0, dy: float = 0.0, derivatives: bool = False):
-    """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring)."""
+    """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring).
+
+    ``pv (14, N)``: per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2),
+    forward, tan(fov_x / 2), tan(fov_y / 2).
+    """
     dt = yf.dtype
     tid = key & 0xFFFFFFFF
     xn, yn = pixel_centre_ndc(c, r, w, h, dt, dx, dy)
+    ex, ey, ez = pv[0], pv[1], pv[2]
     # pixel ray, of unit length along the view axis
-    ray = -back[view] + (xn * (ty * (w / h))[view])[:, None] * right[view] + (yn * ty[view])[:, None] * up[view]
-    e = eye[view]
+    ray = [pv[9 + k] + xn * pv[3 + k] + yn * pv[6 + k] for k in range(3)]
     q = tid >> 1
-    half1 = (tid & 1) == 1
+    odd = tid & 1
+    half1 = odd.to(dt)  # 1.0 on the second triangle of the quad: selects with lerp (torch.where is ~10x slower)
     i = q // n
     j = q - i * n
-    m = view if per_view else torch.zeros_like(view)
-    base = (m * (n + 1) + i) * (n + 1) + j
-    y00, y01, y10, y11 = yf[base], yf[base + 1], yf[base + n + 1], yf[base + n + 2]
+    base = i * (n + 1) + j
+    if per_view:
+        base = base + view * ((n + 1) * (n + 1))
+    y00, y01 = yf.index_select(0, base), yf.index_select(0, base + 1)
+    y10, y11 = yf.index_select(0, base + (n + 1)), yf.index_select(0, base + (n + 2))
     d = 2.0 / n
     x0 = j.to(dt) * d - 1
     z0 = i.to(dt) * d - 1
     # upward plane normal of triangle (v00, v01, v10) or (v01, v11, v10), and one of its corners
-    nx = torch.where(half1, y10 - y11, y00 - y01) * d
-    nz = torch.where(half1, y01 - y11, y00 - y10) * d
-    px = torch.where(half1, x0 + d, x0)
-    py = torch.where(half1, y01, y00)
-    num = (px - e[:, 0]) * nx + (py - e[:, 1]) * (d * d) + (z0 - e[:, 2]) * nz
-    den = ray[:, 0] * nx + ray[:, 1] * (d * d) + ray[:, 2] * nz
-    ok = den.abs() > 1e-30
-    t = num / torch.where(ok, den, torch.ones_like(den))
+    nx = torch.lerp(y00 - y01, y10 - y11, half1) * d
+    nz = torch.lerp(y00 - y10, y01 - y11, half1) * d
+    px = x0 + half1 * d
+    py = torch.lerp(y00, y01, half1)
+    num = (px - ex) * nx + (py - ey) * (d * d) + (z0 - ez) * nz
+    den = ray[0] * nx + ray[1] * (d * d) + ray[2] * nz
+    ok = (den.abs() > 1e-30).to(dt)
+    den_s = torch.lerp(torch.ones_like(den), den, ok)
     zdepth = (key >> 32).to(torch.int32).view(torch.float32).to(dt)  # the rasterizer's depth (edge-on fallback)
-    t = torch.where(ok, t, zdepth)
-    pos = e + t[:, None] * ray
-    uv = torch.stack([(pos[:, 0] + 1) * 0.5, (1 - pos[:, 2]) * 0.5], -1)
-    fx = (pos[:, 0] - x0) / d
-    fz = (pos[:, 2] - z0) / d
+    t = torch.lerp(zdepth, num / den_s, ok)
+    p = [ex + t * ray[0], ey + t * ray[1], ez + t * ray[2]]
+    pos = stack_last(p)
+    uv = stack_last([(p[0] + 1) * 0.5, (1 - p[2]) * 0.5])
+    fx = (p[0] - x0) / d
+    fz = (p[2] - z0) / d
     # barycentrics in the triangle's corner order: (v00, v01, v10) or (v01, v11, v10)
-    bary = torch.where(half1[:, None], torch.stack([1 - fz, fx + fz - 1, 1 - fx], -1),
-                       torch.stack([1 - fx - fz, fx, fz], -1))
+    b0 = torch.lerp(1 - fx - fz, 1 - fz, half1)
+    b1 = torch.lerp(fx, fx + fz - 1, half1)
+    b2 = torch.lerp(fz, 1 - fx, half1)
+    bary = stack_last([b0, b1, b2])
     if vn is None:
-        nrm = torch.zeros_like(pos)
-        nrm[:, 1] = 1
+        nrm = stack_last([torch.zeros_like(t), torch.ones_like(t), torch.zeros_like(t)])
     else:
-        c0 = torch.where(half1, base + 1, base)
-        c1 = torch.where(half1, base + n + 2, base + 1)
+        c0 = base + odd
+        c1 = base + 1 + odd * (n + 1)
         c2 = base + n + 1
-        nrm = normalize3(bary[:, 0:1] * vn[c0] + bary[:, 1:2] * vn[c1] + bary[:, 2:3] * vn[c2])
+        nrm = normalize3(b0[:, None] * vn.index_select(0, c0) + b1[:, None] * vn.index_select(0, c1)
+                         + b2[:, None] * vn.index_select(0, c2))
     duv_dx = duv_dy = None
     if derivatives:  # d P / d pixel on the plane: t (d ray - ray (d ray . n) / (ray . n)), uv = (x + 1, 1 - z) / 2
-        tx = (ty * (w / h))[view]
-        dr_x = (2.0 / w) * tx[:, None] * right[view]
-        dr_y = -(2.0 / h) * ty[view][:, None] * up[view]
-        nvec = torch.stack([nx, torch.full_like(nx, d * d), nz], -1)
-        den_s = torch.where(ok, den, torch.ones_like(den))[:, None]
         out = []
-        for dr in (dr_x, dr_y):
-            dp = t[:, None] * (dr - ray * (dr * nvec).sum(-1, keepdim=True) / den_s)
-            out.append(torch.stack([dp[:, 0] * 0.5, -dp[:, 2] * 0.5], -1))
+        for step, col in ((2.0 / w, 3), (-2.0 / h, 6)):
+            dr = [step * pv[col + k] for k in range(3)]
+            dot = (dr[0] * nx + dr[1] * (d * d) + dr[2] * nz) / den_s
+            out.append(stack_last([t * (dr[0] - ray[0] * dot) * 0.5, -(t * (dr[2] - ray[2] * dot)) * 0.5]))
         duv_dx, duv_dy = out
     return tid, t, pos, uv, bary, nrm, duv_dx, duv_dy

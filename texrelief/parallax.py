@@ -14,7 +14,7 @@ from typing import Callable
 
 import torch
 
-from .shading import normalize3
+from .shading import normalize3, stack_last
 
 HeightFetch = Callable[[torch.Tensor], torch.Tensor]
 
@@ -34,7 +34,7 @@ def tangent_view(eye: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         eye: camera positions broadcastable to ``position (..., 3)`` world points.
     """
     v = normalize3(eye - position)
-    return torch.stack([v[..., 0], -v[..., 2], v[..., 1]], -1)
+    return stack_last([v[..., 0], -v[..., 2], v[..., 1]])
 
 
 def _per_height(v_t: torch.Tensor) -> torch.Tensor:

@@ -58,28 +58,6 @@ def new_zbuffer(b: int, h: int, w: int, device=None) -> torch.Tensor:
     return torch.full((b * h * w,), EMPTY, dtype=torch.int64, device=device)
 
 
-def edge_functions(tri: torch.Tensor):
-    """Edge-function coefficients ``(..., 3, 3)`` and determinant ``(...)`` of ``tri (..., 3, 3)``.
-
-    Row k is ``v_{k+1} x v_{k+2}``; ``b_k(p) = row_k . (px, py, 1)``.
-    """
-    v0, v1, v2 = tri.unbind(-2)
-    e = torch.stack([_cross(v1, v2), _cross(v2, v0), _cross(v0, v1)], -2)
-    det = (v0 * e[..., 0, :]).sum(-1)
-    return e, det
-
-
-def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a x b`` from separate multiplies and subtractions, so ``a x b == -(b x a)`` exactly.
-
-    (``torch.linalg.cross`` may fuse multiply-adds, which breaks the exact
-    antisymmetry that makes shared edges watertight.)
-    """
-    a0, a1, a2 = a.unbind(-1)
-    b0, b1, b2 = b.unbind(-1)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
-
-
 def _near_clipped_box(tri: torch.Tensor):
     """NDC box ``(xmin, xmax, ymin, ymax)`` of triangles that cross the near plane: the corners in
     front and the points where the edges cross the plane."""
@@ -106,13 +84,16 @@ def _near_clipped_box(tri: torch.Tensor):
             torch.cat(hi_y, -1).amax(-1))
 
 
+#: margin (pixels) that keeps centres on a box's edge inside it; the edge functions decide exactly
+_BOX_EPS = 1e-3
+
+
 def _pixel_box(xmin, xmax, ymin, ymax, h: int, w: int):
     """Rows/cols ``r0, nr, c0, nc`` of the pixel centres in an NDC box (``nr, nc <= 0``: none).
 
     Pixel c has its centre at x_ndc = 2 (c + 0.5) / W - 1; row r at y_ndc = 1 - 2 (r + 0.5) / H.
-    A small margin keeps centres on the box edge; the edge functions decide exactly.
     """
-    eps = 1e-3
+    eps = _BOX_EPS
     c0 = torch.ceil(((xmin + 1) * (w / 2) - 0.5 - eps).clamp(-1, w)).long().clamp(0, w - 1)
     c1 = torch.floor(((xmax + 1) * (w / 2) - 0.5 + eps).clamp(-1, w)).long().clamp(max=w - 1)
     r0 = torch.ceil(((1 - ymax) * (h / 2) - 0.5 - eps).clamp(-1, h)).long().clamp(0, h - 1)
@@ -120,48 +101,129 @@ def _pixel_box(xmin, xmax, ymin, ymax, h: int, w: int):
     return r0, r1 - r0 + 1, c0, c1 - c0 + 1
 
 
+#: rows of a vertex record (see :func:`_vertex_records`)
+_VX, _VY, _VW, _CLO, _CHI, _RLO, _RHI = range(7)
+_VREC = 7
+
+
+@maybe_compiled
+def _vertex_records(x, y, ww, h: int, w: int):
+    """``(7, ...)`` record per vertex: clip-space x, y, w and the pixel-centre span it reaches.
+
+    Rows ``_CLO, _CHI`` are the first column whose centre is at or right of the vertex and
+    the last at or left of it (``ceil`` / ``floor`` of its pixel x, with a small margin, clamped
+    to [-1, W]); ``_RLO, _RHI`` the same for rows. A triangle's box of centres is then the min of
+    its corners' ``_CLO`` to the max of their ``_CHI``, exactly :func:`_pixel_box` of its
+    projected corners. Vertices behind the near plane get an empty span (the box of a triangle
+    crossing the plane is computed from its clipped polygon instead).
+
+    Records are planar (one row per quantity, vertices along the last dimension): torch's CPU
+    kernels vectorise along the innermost dimension only, so every per-triangle and
+    per-candidate tensor here keeps the triangles innermost.
+    """
+    eps = _BOX_EPS
+    front = ww >= NEAR
+    ws = torch.where(front, ww, torch.ones_like(ww))
+    fx = ((x / ws + 1) * (w / 2) - 0.5)
+    fy = ((1 - y / ws) * (h / 2) - 0.5)
+    clo = torch.where(front, torch.ceil((fx - eps).clamp(-1, w)), torch.full_like(fx, w + 1))
+    chi = torch.where(front, torch.floor((fx + eps).clamp(-1, w)), torch.full_like(fx, -2))
+    rlo = torch.where(front, torch.ceil((fy - eps).clamp(-1, h)), torch.full_like(fy, h + 1))
+    rhi = torch.where(front, torch.floor((fy + eps).clamp(-1, h)), torch.full_like(fy, -2))
+    return torch.stack([x, y, ww, clo, chi, rlo, rhi])
+
+
 #: boxes up to 16 x 16 pixels are tested as dense blocks, grouped by these widths and heights
 _LEVELS = (1, 2, 3, 4, 6, 8, 12, 16)
 _LARGE = len(_LEVELS) ** 2  # class of the boxes enumerated pixel by pixel
 _DROPPED = _LARGE + 1  # class of the triangles that cover no pixel centre
+#: level of a box extent 0..17 (17: beyond the largest level)
+_LEVEL_OF = [0] + [sum(e > lv for lv in _LEVELS) for e in range(1, 18)]
+
+# rows of the per-triangle record: edge functions e0, e1, e2 and their sum S, each
+# a * x + (b * y + c) in NDC (sign-normalised: covered <=> every e_k > thr_k and S > 0), then
+# |det| (depth = |det| / S)
+_A, _B, _C, _THR, _ADET = slice(0, 4), slice(4, 8), slice(8, 12), slice(12, 16), 16
+_TREC = 17
+# rows of the integer record: recorded id, first pixel of the box in the z-buffer, box rows/cols
+_TID, _PIX, _R0, _C0, _NR, _NC = range(6)
 
 
-def _size_class(nr, nc):
-    lw = sum((nc > lv).long() for lv in _LEVELS)
-    lh = sum((nr > lv).long() for lv in _LEVELS)
-    large = (lw == len(_LEVELS)) | (lh == len(_LEVELS))
-    return torch.where(large, torch.full_like(lw, _LARGE), lw * len(_LEVELS) + lh)
+def _cross(a, b):
+    """``a x b`` of 3-tuples of tensors from separate multiplies and subtractions, so that
+    ``a x b == -(b x a)`` exactly (a fused multiply-add would break the antisymmetry that makes
+    shared edges watertight)."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+def edge_functions(tri: torch.Tensor):
+    """Edge-function coefficients ``(..., 3, 3)`` and determinant ``(...)`` of ``tri (..., 3, 3)``.
+
+    Row k is ``v_{k+1} x v_{k+2}``; ``b_k(p) = row_k . (px, py, 1)``.
+    """
+    v0, v1, v2 = (tuple(v.unbind(-1)) for v in tri.unbind(-2))
+    e = [_cross(v1, v2), _cross(v2, v0), _cross(v0, v1)]
+    det = v0[0] * e[0][0] + v0[1] * e[0][1] + v0[2] * e[0][2]
+    return torch.stack([torch.stack(r, -1) for r in e], -2), det
 
 
 @maybe_compiled
-def _setup(flat, h: int, w: int):
-    """Per-triangle set-up: sign-normalised edge functions, tie thresholds, |det|, pixel box, size class.
+def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Tensor, tid: torch.Tensor,
+           h: int, w: int):
+    """Per-triangle set-up from the corners' vertex records ``r0, r1, r2 (7, T)``.
+
+    Returns the float record ``(17, T)`` (sign-normalised edge functions, their sum, tie
+    thresholds, |det|), the integer record ``(6, T)``, the size class ``(T,)``,
+    ``crossing (T,)`` (crosses the near plane: its box is still to be computed) and
+    ``ok (T,)`` (a proper triangle with a corner in front).
 
     A centre exactly on an edge goes to the side whose edge normal (a, b) is "left/top":
-    ``b_k > thr_k`` with ``thr_k = 0``, or ``-tiny`` (i.e. ``b_k >= 0``) on those edges. A
+    ``e_k > thr_k`` with ``thr_k = 0``, or ``-tiny`` (i.e. ``e_k >= 0``) on those edges. A
     shared edge has exactly negated coefficients, so exactly one of its two triangles takes
-    the pixel. Triangles crossing the near plane get a provisional box (``crossing``).
+    the pixel. The coefficients are computed in float64 and then rounded: float32 edge lines
+    computed directly miss the shared vertex by a few ulps, and on fine grids a pixel centre
+    now and then falls in the sliver between them (a hole); rounding keeps them antisymmetric.
     """
-    # in float64, then rounded: float32 edge lines computed directly miss the shared vertex by a
-    # few ulps, and on fine grids a pixel centre now and then falls in the sliver between them (a
-    # hole); rounding the float64 coefficients keeps them exactly antisymmetric
-    e, det = edge_functions(flat.double())
-    e, det = e.to(flat.dtype), det.to(flat.dtype)
+    dt = r0.dtype
+    hp = torch.float64
+    v = [(r[_VX].to(hp), r[_VY].to(hp), r[_VW].to(hp)) for r in (r0, r1, r2)]
+    e = [_cross(v[1], v[2]), _cross(v[2], v[0]), _cross(v[0], v[1])]
+    det = v[0][0] * e[0][0] + v[0][1] * e[0][1] + v[0][2] * e[0][2]
     sgn = torch.where(det < 0, -torch.ones_like(det), torch.ones_like(det))
-    e = e * sgn[:, None, None]  # covered <=> every b_k >= 0
-    ea, eb = e[..., 0], e[..., 1]
+    t = det.shape[0]
+    rec = torch.empty(_TREC, t, dtype=dt, device=det.device)
+    for j in range(3):  # coefficient a, b, c of e0, e1, e2 and of S = e0 + e1 + e2 (in front where > 0)
+        cj = [e[k][j] * sgn for k in range(3)]
+        for k in range(3):
+            rec[4 * j + k] = cj[k]
+        rec[4 * j + 3] = cj[0] + cj[1] + cj[2]
+    ea, eb = rec[0:3], rec[4:7]
     tie = (ea > 0) | ((ea == 0) & (eb > 0))
-    tiny = torch.finfo(e.dtype).tiny
-    thr = torch.where(tie, torch.full_like(ea, -tiny), torch.zeros_like(ea))
-    xs, ys, ws = flat.unbind(-1)
-    front = ws >= NEAR
-    crossing = ~front.all(-1)
-    ws_safe = torch.where(front, ws, torch.ones_like(ws))
-    qx, qy = xs / ws_safe, ys / ws_safe
-    r0, nr, c0, nc = _pixel_box(qx.amin(-1), qx.amax(-1), qy.amin(-1), qy.amax(-1), h, w)
-    ok = (det != 0) & torch.isfinite(det) & front.any(-1)
-    cls = torch.where(ok & (nr > 0) & (nc > 0), _size_class(nr, nc), torch.full_like(nr, _DROPPED))
-    return e, thr, det.abs(), r0, nr, c0, nc, cls, crossing, ok
+    rec[12:15] = torch.where(tie, torch.full_like(ea, -torch.finfo(dt).tiny), torch.zeros_like(ea))
+    rec[15] = 0
+    rec[_ADET] = det.abs()
+    fr = [r[_VW] >= NEAR for r in (r0, r1, r2)]
+    front_any = fr[0] | fr[1] | fr[2]
+    crossing = front_any & ~(fr[0] & fr[1] & fr[2])
+    c0 = torch.minimum(torch.minimum(r0[_CLO], r1[_CLO]), r2[_CLO]).long().clamp(0, w - 1)
+    c1 = torch.maximum(torch.maximum(r0[_CHI], r1[_CHI]), r2[_CHI]).long().clamp(max=w - 1)
+    rr0 = torch.minimum(torch.minimum(r0[_RLO], r1[_RLO]), r2[_RLO]).long().clamp(0, h - 1)
+    rr1 = torch.maximum(torch.maximum(r0[_RHI], r1[_RHI]), r2[_RHI]).long().clamp(max=h - 1)
+    nr, nc = rr1 - rr0 + 1, c1 - c0 + 1
+    ok = (det != 0) & torch.isfinite(det) & front_any
+    irec = torch.stack([tid, view * (h * w) + rr0 * w + c0, rr0, c0, nr, nc])
+    return rec, irec, _classify(nr, nc, ok), crossing, ok
+
+
+def _classify(nr, nc, ok):
+    """Size class of boxes ``nr x nc`` (``_DROPPED`` where empty or not ``ok``)."""
+    lut = torch.tensor(_LEVEL_OF, device=nr.device)
+    lw, lh = lut[nc.clamp(0, 17)], lut[nr.clamp(0, 17)]
+    top = len(_LEVELS)
+    cls = torch.where((lw == top) | (lh == top), torch.full_like(lw, _LARGE), lw * top + lh)
+    return torch.where(ok & (nr > 0) & (nc > 0), cls, torch.full_like(cls, _DROPPED))
 
 
 def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_offset: int = 0,
@@ -184,116 +246,112 @@ def rasterize_triangles(tri: torch.Tensor, view: torch.Tensor, tid: torch.Tensor
                         zbuf: torch.Tensor, candidate_chunk: int = CANDIDATE_CHUNK) -> None:
     """Rasterize ``tri (K, 3, 3)`` clip-space (x, y, w) triangles of views ``view (K,)`` into ``zbuf``.
 
-    ``tid (K,)`` is the id recorded for each. Small triangles (the common case)
-    are tested as dense blocks of candidate pixels, grouped by box size, with
-    their per-triangle data broadcast rather than gathered; larger ones
-    enumerate exactly the pixels of their box. Both evaluate the same
-    expression for a pixel, so the result does not depend on the path.
+    ``tid (K,)`` is the id recorded for each.
     """
     if tri.shape[0] == 0:
         return
-    e, thr, adet, r0, nr, c0, nc, cls, crossing, ok = _setup(tri, h, w)
+    p = tri.permute(2, 1, 0).contiguous()  # (x/y/w, corner, K)
+    rec = _vertex_records(p[0], p[1], p[2], h, w)  # (7, 3, K)
+    _rasterize_records(rec[:, 0], rec[:, 1], rec[:, 2], view, tid, h, w, zbuf, candidate_chunk)
+
+
+def _rasterize_records(r0, r1, r2, view, tid, h: int, w: int, zbuf: torch.Tensor,
+                       candidate_chunk: int = CANDIDATE_CHUNK) -> None:
+    """Rasterize the triangles with corner vertex records ``r0, r1, r2 (7, K)``.
+
+    Small triangles (the common case) are tested as dense blocks of candidate pixels, grouped
+    by box size, with their per-triangle data broadcast rather than gathered; larger ones
+    enumerate exactly the pixels of their box. Both evaluate the same expression for a pixel,
+    so the result does not depend on the path.
+    """
+    rec, irec, cls, crossing, ok = _setup(r0, r1, r2, view, tid, h, w)
     cross = crossing.nonzero()[:, 0]
     if cross.numel():  # rare: the box of the part in front of the near plane
-        cr0, cnr, cc0, cnc = _pixel_box(*_near_clipped_box(tri[cross]), h, w)
-        r0[cross], nr[cross], c0[cross], nc[cross] = cr0, cnr, cc0, cnc
-        cls[cross] = torch.where(ok[cross] & (cnr > 0) & (cnc > 0), _size_class(cnr, cnc),
-                                 torch.full_like(cnr, _DROPPED))
+        tri = torch.stack([r[_VX:_VW + 1, cross].t() for r in (r0, r1, r2)], 1)  # (C, 3, 3)
+        cr0, cnr, cc0, cnc = _pixel_box(*_near_clipped_box(tri), h, w)
+        irec[:, cross] = torch.stack([irec[_TID, cross], view[cross] * (h * w) + cr0 * w + cc0, cr0, cc0, cnr, cnc])
+        cls[cross] = _classify(cnr, cnc, ok[cross])
     cls = cls.to(torch.uint8)  # sorting bytes is ~6x faster than int64
     counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
     kept = sum(counts[:_DROPPED])
     if kept == 0:
         return
     order = torch.argsort(cls, stable=True)[:kept]  # classes contiguous, dropped ones cut
-    td = _TriangleData(e=e[order], thr=thr[order], adet=adet[order], tid=tid[order], base=view[order] * (h * w),
-                       r0=r0[order], c0=c0[order], nr=nr[order], nc=nc[order])
+    rec, irec = rec.index_select(1, order), irec.index_select(1, order)  # (3x faster than rec[:, order])
     start = 0
     for c, cnt in enumerate(counts[:_DROPPED]):
         if cnt == 0:
             continue
         if c == _LARGE:
-            _rasterize_large(td.slice(start, start + cnt), h, w, zbuf, candidate_chunk)
+            _rasterize_large(rec[:, start:start + cnt], irec[:, start:start + cnt], h, w, zbuf, candidate_chunk)
         else:
             bw, bh = _LEVELS[c // len(_LEVELS)], _LEVELS[c % len(_LEVELS)]
             per = max(1, candidate_chunk // (bw * bh))
             for k0 in range(start, start + cnt, per):
-                _rasterize_dense(td.slice(k0, min(k0 + per, start + cnt)), bh, bw, h, w, zbuf)
+                k1 = min(k0 + per, start + cnt)
+                pix, key = _dense_keys(rec[:, k0:k1], irec[:, k0:k1], bh, bw, h, w, zbuf.numel())
+                zbuf.scatter_reduce_(0, pix, key, reduce="amin")
         start += cnt
 
 
-@dataclass
-class _TriangleData:
-    """Per-triangle set-up of the kept triangles (sign-normalised edge functions, box, ids)."""
-
-    e: torch.Tensor      # (K, 3, 3)
-    thr: torch.Tensor    # (K, 3)
-    adet: torch.Tensor   # (K,)
-    tid: torch.Tensor    # (K,) triangle id
-    base: torch.Tensor   # (K,) first pixel of the triangle's view in the z-buffer
-    r0: torch.Tensor
-    c0: torch.Tensor
-    nr: torch.Tensor
-    nc: torch.Tensor
-
-    def take(self, i: torch.Tensor) -> "_TriangleData":
-        return _TriangleData(**{k: v[i] for k, v in self.__dict__.items()})
-
-    def slice(self, a: int, b: int) -> "_TriangleData":
-        return _TriangleData(**{k: v[a:b] for k, v in self.__dict__.items()})
+def _edge_values(a, b, c, px, py):
+    """The edge functions at pixel centres, ``(b * py + c) + a * px``: the one expression every
+    path evaluates (dense blocks compute ``b * py + c`` once per row and ``a * px`` once per
+    column, then add them), so a pixel's value is bit-identical whichever path tests it."""
+    return (b * py + c) + a * px
 
 
-def _rasterize_dense(td: _TriangleData, bh: int, bw: int, h: int, w: int, zbuf: torch.Tensor) -> None:
-    """Test every pixel of a ``bh x bw`` block at each triangle's box corner."""
-    pix, key, inside = _dense_keys(td.e, td.thr, td.adet, td.tid, td.base, td.r0, td.c0, td.nr, td.nc, bh, bw, h, w)
-    sel = inside.nonzero()[:, 0]  # scatter only the covered candidates (a fraction of the padded blocks)
-    zbuf.scatter_reduce_(0, pix[sel], key[sel], reduce="amin")
-
-
-def _cover_keys(e, thr, adet, tid, px, py):
-    """Coverage and z-buffer keys of candidate pixels (all arguments broadcast together).
-
-    ``e (..., 3, 3)`` sign-normalised edge functions, ``thr (..., 3)`` tie thresholds,
-    ``adet``, ``tid`` per triangle; ``px``, ``py`` the candidates' NDC. A pixel is covered
-    when every ``b_k > thr_k``, it lies in front (``sum b > 0``) and its depth
-    ``|det| / sum b`` is inside [near, far]. Returns ``(inside, key)``.
-    """
-    inside = None
-    s = None
-    for k in range(3):
-        bk = e[..., k, 0] * px + e[..., k, 1] * py + e[..., k, 2]
-        ins = bk > thr[..., k]
-        inside = ins if inside is None else inside & ins
-        s = bk if s is None else s + bk
-    inside = inside & (s > 0)
-    depth = adet / s
+def _keys(depth, tid, inside):
+    """z-buffer keys ``(float32_bits(depth) << 32) | tid``, ``EMPTY`` (never wins) where not
+    ``inside`` or outside [near, far] (arithmetic, not ``where``: that is ~10x slower on CPUs)."""
     inside = inside & (depth >= NEAR) & (depth <= FAR)
     key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | tid
-    return inside, key
+    # a drawn key is >= 0, so key | EMPTY == EMPTY; & EMPTY clears the sign of NaN depths' bits
+    return (key | (~inside).to(torch.int64) * EMPTY) & EMPTY
 
 
 @maybe_compiled
-def _dense_keys(e, thr, adet, tid, base, r0, c0, nr, nc, bh: int, bw: int, h: int, w: int):
-    """Pixel indices, z-buffer keys and coverage of the dense blocks, flattened."""
-    dev = e.device
-    dc = torch.arange(bw, device=dev)
-    dr = torch.arange(bh, device=dev)
-    ok_c = dc < nc[:, None]  # (K, bw)
-    ok_r = dr < nr[:, None]  # (K, bh)
-    cols = torch.where(ok_c, c0[:, None] + dc, c0[:, None])
-    rows = torch.where(ok_r, r0[:, None] + dr, r0[:, None])
-    px, py = pixel_centre_ndc(cols, rows, w, h, e.dtype)
-    # per-triangle values as (K, 1, 1, ...) against candidates (K, bh, bw)
-    inside, key = _cover_keys(e[:, None, None], thr[:, None, None], adet[:, None, None], tid[:, None, None],
-                              px[:, None, :], py[:, :, None])
-    inside = inside & ok_r[:, :, None] & ok_c[:, None, :]
-    pix = base[:, None, None] + rows[:, :, None] * w + cols[:, None, :]
-    return pix.reshape(-1), key.reshape(-1), inside.reshape(-1)
+def _dense_keys(rec, irec, bh: int, bw: int, h: int, w: int, size: int):
+    """Pixel indices and z-buffer keys of the ``bh x bw`` blocks at each box's corner (``EMPTY``
+    where not covered: scattering every candidate is cheaper than compacting the covered ones).
+
+    Candidates outside a triangle's box get NaN coordinates, so every comparison fails there.
+    Tensors are ``(..., K)``: the triangles innermost.
+    """
+    dev, dt = rec.device, rec.dtype
+    dc = torch.arange(bw, device=dev)[:, None]
+    dr = torch.arange(bh, device=dev)[:, None]
+    px, py = pixel_centre_ndc(irec[_C0] + dc, irec[_R0] + dr, w, h, dt)
+    nan = torch.full((), float("nan"), dtype=dt, device=dev)
+    px = torch.where(dc < irec[_NC], px, nan)  # (bw, K)
+    py = torch.where(dr < irec[_NR], py, nan)  # (bh, K)
+    ax = rec[_A, None] * px  # (4, bw, K)
+    byc = rec[_B, None] * py + rec[_C, None]  # (4, bh, K)
+    e = byc[:, :, None] + ax[:, None]  # (4, bh, bw, K): _edge_values, separably
+    gt = e > rec[_THR, None, None]
+    inside = gt[0] & gt[1] & gt[2] & gt[3]  # (bh, bw, K)
+    # a block past the box may run past the image: those candidates are EMPTY, any index will do
+    pix = (irec[_PIX] + (dr * w + dc.view(1, bw))[:, :, None]).clamp_(max=size - 1)
+    return pix.view(-1), _keys(rec[_ADET] / e[3], irec[_TID], inside).view(-1)
 
 
-def _rasterize_large(td: _TriangleData, h: int, w: int, zbuf: torch.Tensor, candidate_chunk: int) -> None:
+@maybe_compiled
+def _large_keys(rec, irec, k, rows, cols, h: int, w: int):
+    """Pixel indices and z-buffer keys of the covered candidates ``(k, rows, cols)`` (triangle, pixel)."""
+    px, py = pixel_centre_ndc(cols, rows, w, h, rec.dtype)
+    r = rec.index_select(1, k)
+    e = _edge_values(r[_A], r[_B], r[_C], px, py)  # (4, N)
+    gt = e > r[_THR]
+    ir = irec.index_select(1, k)
+    return (ir[_PIX] - ir[_R0] * w - ir[_C0] + rows * w + cols,
+            _keys(r[_ADET] / e[3], ir[_TID], gt[0] & gt[1] & gt[2] & gt[3]))
+
+
+def _rasterize_large(rec, irec, h: int, w: int, zbuf: torch.Tensor, candidate_chunk: int) -> None:
     """Enumerate exactly the pixels of each (large) box, in ranges of ``candidate_chunk``."""
-    dev = td.e.device
-    count = td.nr * td.nc
+    dev = rec.device
+    nc = irec[_NC]
+    count = irec[_NR] * nc
     ends = torch.cumsum(count, 0)
     starts = ends - count
     total = int(ends[-1])
@@ -304,19 +362,16 @@ def _rasterize_large(td: _TriangleData, h: int, w: int, zbuf: torch.Tensor, cand
         part = torch.minimum(ends[tlo:thi], torch.tensor(z, device=dev)) - \
             torch.maximum(starts[tlo:thi], torch.tensor(a, device=dev))
         k = torch.repeat_interleave(torch.arange(tlo, thi, device=dev), part, output_size=z - a)
-        off = torch.arange(a, z, device=dev) - starts[k]
-        ncol = td.nc[k]
+        off = torch.arange(a, z, device=dev) - starts.index_select(0, k)
+        ncol = nc.index_select(0, k)
         dr = off // ncol
-        rows = td.r0[k] + dr
-        cols = td.c0[k] + (off - dr * ncol)
-        px, py = pixel_centre_ndc(cols, rows, w, h, td.e.dtype)
-        inside, key = _cover_keys(td.e[k], td.thr[k], td.adet[k], td.tid[k], px, py)
-        sel = inside.nonzero()[:, 0]
-        zbuf.scatter_reduce_(0, (td.base[k] + rows * w + cols)[sel], key[sel], reduce="amin")
+        pix, key = _large_keys(rec, irec, k, irec[_R0].index_select(0, k) + dr,
+                               irec[_C0].index_select(0, k) + (off - dr * ncol), h, w)
+        zbuf.scatter_reduce_(0, pix, key, reduce="amin")
 
 
 #: triangle-views projected at once by :func:`rasterize_grid`
-TRIANGLES_PER_BLOCK = 1 << 20
+TRIANGLES_PER_BLOCK = 1 << 16
 
 
 def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK,
@@ -325,9 +380,9 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLE
 
     The grid is streamed in blocks of quad rows, so memory is bounded by the
     block and the image, whatever the grid size. Each lattice vertex is
-    projected once per view; a triangle whose box holds no pixel centre (most of
-    them on a fine grid) is culled from its corners' projections before any
-    per-triangle set-up.
+    projected once per view, with the span of pixel centres it reaches; a quad
+    whose box holds no pixel centre (most of them on a fine grid) is culled from
+    its corners' spans before any per-triangle set-up.
     """
     b, h, w = len(cameras), cameras.height, cameras.width
     mats = cameras.full_matrix().to(hf.y.dtype)
@@ -337,47 +392,43 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLE
     rows = max(1, triangles_per_block // max(1, 2 * n * b))
     for r0 in range(0, n, rows):
         r1 = min(n, r0 + rows)
-        clip = lattice_clip(hf, mats, r0, r1)  # (B, R+1, n+1, 3)
-        keep = _grid_keep(clip, h, w)  # (B, R, n, 2)
-        idx = keep.view(-1).nonzero()[:, 0]
-        if idx.numel() == 0:
+        clip = lattice_clip(hf, mats, r0, r1)  # (B, R+1, n+1, 3), planar in memory
+        vrec = _vertex_records(clip[..., 0], clip[..., 1], clip[..., 2], h, w)  # (7, B, R+1, n+1)
+        vic = _grid_keep(vrec, w, h).nonzero()  # (Q, 3): view, quad row in the block, quad column
+        if vic.shape[0] == 0:
             continue
-        half = idx % 2
-        q = idx // 2
-        j = q % n
-        rest = q // n
-        i = rest % (r1 - r0)
-        view = rest // (r1 - r0)
-        cf = clip.reshape(-1, 3)
+        view, i, j = vic.unbind(1)
+        flat = vrec.view(_VREC, -1)
         base = (view * (r1 - r0 + 1) + i) * (n + 1) + j  # v00 of the quad in the block's lattice
-        v00, v01, v10, v11 = cf[base], cf[base + 1], cf[base + n + 1], cf[base + n + 2]
-        h1 = (half == 1)[:, None]
-        tri = torch.stack([torch.where(h1, v01, v00), torch.where(h1, v11, v01), v10], 1)
-        tid = 2 * ((i + r0) * n + j) + half
-        rasterize_triangles(tri, view, tid, h, w, zbuf)
+        v00, v01, v10, v11 = (flat.index_select(1, base + o) for o in (0, 1, n + 1, n + 2))
+        q2 = 2 * ((i + r0) * n + j)
+        # the two triangles of each quad (see grid.py): (v00, v01, v10) and (v01, v11, v10)
+        _rasterize_records(torch.cat([v00, v01], 1), torch.cat([v01, v11], 1), torch.cat([v10, v10], 1),
+                           torch.cat([view, view]), torch.cat([q2, q2 + 1]), h, w, zbuf)
     return zbuf
 
 
 @maybe_compiled
-def _grid_keep(clip: torch.Tensor, h: int, w: int) -> torch.Tensor:
-    """``(B, R, n, 2)`` bool: the triangle may cover a pixel centre (its box holds one, by the
-    same :func:`_pixel_box` the set-up uses, or it crosses the near plane and is left to the
-    exact test)."""
-    x, y, ww = clip.unbind(-1)
-    front = ww >= NEAR
-    ws = torch.where(front, ww, torch.ones_like(ww))
-    qx, qy = x / ws, y / ws
-    lattice = (slice(None, -1), slice(None, -1)), (slice(None, -1), slice(1, None)), \
-        (slice(1, None), slice(None, -1)), (slice(1, None), slice(1, None))
-    v00, v01, v10, v11 = [(qx[:, a, b], qy[:, a, b], front[:, a, b]) for a, b in lattice]
-    keeps = []
-    for corners in ((v00, v01, v10), (v01, v11, v10)):  # the two triangles of each quad (see grid.py)
-        (x0, y0, f0), (x1, y1, f1), (x2, y2, f2) = corners
-        _, nr, _, nc = _pixel_box(torch.minimum(torch.minimum(x0, x1), x2), torch.maximum(torch.maximum(x0, x1), x2),
-                                  torch.minimum(torch.minimum(y0, y1), y2), torch.maximum(torch.maximum(y0, y1), y2),
-                                  h, w)
-        keeps.append(torch.where(f0 & f1 & f2, (nr > 0) & (nc > 0), f0 | f1 | f2))
-    return torch.stack(keeps, -1)
+def _grid_keep(vrec: torch.Tensor, w: int, h: int) -> torch.Tensor:
+    """``(B, R, n)`` bool: the quad may cover a pixel centre (the box of its four corners' spans
+    holds one, or it crosses the near plane and is left to the exact test)."""
+    def corners(row):
+        v = vrec[row]
+        return v[:, :-1, :-1], v[:, :-1, 1:], v[:, 1:, :-1], v[:, 1:, 1:]
+
+    def lo(row):
+        a, b, c, d = corners(row)
+        return torch.minimum(torch.minimum(a, b), torch.minimum(c, d))
+
+    def hi(row):
+        a, b, c, d = corners(row)
+        return torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
+
+    f = [x >= NEAR for x in corners(_VW)]
+    front_all = f[0] & f[1] & f[2] & f[3]
+    front_any = f[0] | f[1] | f[2] | f[3]
+    box = (hi(_CHI).clamp(max=w - 1) >= lo(_CLO).clamp(min=0)) & (hi(_RHI).clamp(max=h - 1) >= lo(_RLO).clamp(min=0))
+    return torch.where(front_all, box, front_any)
 
 
 def resolve(zbuf: torch.Tensor, b: int, h: int, w: int):

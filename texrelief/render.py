@@ -13,7 +13,7 @@ import torch
 from ._checks import TexreliefError
 from ._compile import compiling
 from .cameras import Cameras
-from .gbuffer import GBuffer, Surface, grid_surface
+from .gbuffer import GBuffer, Surface, grid_surface, per_pixel
 from .grid import Heightfield, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
 from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
@@ -231,19 +231,23 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size)
     with _flush_denormals(), compiling(compile):
         prep = _Prepared(scene, device, dtype)
-        out = None
+        if batch_size >= b:
+            return _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer)
+        # the whole result, allocated once; each chunk of views is assembled straight into its slice
+        h, w = cameras.height, cameras.width
+        out = {f: torch.empty((b, c, h, w) if c else (b, h, w), dtype=torch.bool if f == "mask" else dtype,
+                              device=device) for f, c in _FIELDS.items()}
+        gb = None
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
-            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer)
-            if s0 == 0 and sl.stop == b:
-                return part  # one chunk: no copy
-            if out is None:  # the whole result, filled chunk by chunk (no concatenation of parts)
-                out = {f: _empty_like_batch(getattr(part, f), b) for f in _FIELDS}
-                gb = {k: _empty_like_batch(getattr(part.gbuffer, k), b) for k in GBuffer.__dataclass_fields__} \
-                    if keep_gbuffer else None
-            for f in _FIELDS:
-                out[f][sl] = getattr(part, f)
+            dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
+            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, dest)
+            if dest is None:
+                for f in _FIELDS:
+                    out[f][sl] = getattr(part, f)
             if keep_gbuffer:
+                if gb is None:
+                    gb = {k: _empty_like_batch(getattr(part.gbuffer, k), b) for k in GBuffer.__dataclass_fields__}
                 for k in gb:
                     gb[k][sl] = getattr(part.gbuffer, k)
             del part
@@ -252,7 +256,9 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     return RenderResult(**out, gbuffer=GBuffer(**gb) if keep_gbuffer else None)
 
 
-_FIELDS = ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao", "coverage")
+#: the image fields of a RenderResult and their channels (0: a (B, H, W) image)
+_FIELDS = {"rgb": 3, "mask": 0, "depth": 0, "position": 3, "normal": 3, "uv": 2, "albedo": 3, "ao": 0,
+           "coverage": 0}
 
 
 def _empty_like_batch(t: torch.Tensor, b: int) -> torch.Tensor:
@@ -278,11 +284,13 @@ def sample_offsets(samples: int) -> list:
     return [((i + 0.5) / k - 0.5, (j + 0.5) / k - 0.5) for j in range(k) for i in range(k)]
 
 
-def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool) -> RenderResult:
-    """One chunk of views, box-filtering ``scene.samples`` samples per pixel."""
+def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool,
+                    dest: dict | None = None) -> RenderResult:
+    """One chunk of views, box-filtering ``scene.samples`` samples per pixel (one sample: the
+    images are written into ``dest`` when given)."""
     offs = sample_offsets(scene.samples)
     if len(offs) == 1:
-        return _render_chunk(scene, prep, cams, sl, keep_gbuffer)
+        return _render_chunk(scene, prep, cams, sl, keep_gbuffer, dest)
     acc = None
     gb = None
     for k, (dx, dy) in enumerate(offs):
@@ -303,7 +311,8 @@ def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, kee
                         gbuffer=gb)
 
 
-def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool) -> RenderResult:
+def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool,
+                  dest: dict | None = None) -> RenderResult:
     hf = prep.hf
     if hf.y.shape[0] > 1:
         hf = Heightfield(hf.n, hf.y[sl])
@@ -312,7 +321,7 @@ def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_
     surf = grid_surface(hf, vn, cams, zbuf, derivatives=scene.filtering != "bilinear")
     out = shade(scene, prep, cams, surf, sl)
     gb = GBuffer.from_surface(surf) if keep_gbuffer else None
-    return _assemble(scene, surf, out, gb)
+    return _assemble(scene, surf, out, gb, dest)
 
 
 def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice) -> dict:
@@ -321,7 +330,7 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     Returns the per-pixel ``(N, C)`` results and ``keep (N,)`` (False where discarded).
     """
     uv = surf.uv
-    eye = cams.eye.to(uv.dtype)[surf.view]
+    eye = per_pixel(cams.eye.to(uv.dtype), surf.counts)
     mode = scene.parallax.mode
     keep = None
     height = PointSampler(_take(prep.height, sl), surf.counts)
@@ -360,38 +369,38 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}
 
 
-def _assemble(scene: Scene, surf: Surface, out: dict, gb) -> RenderResult:
-    """Scatter the drawn pixels' results into images (background elsewhere).
-
-    Multi-channel images are ``(B, C, H, W)`` in channels-last memory
-    (``torch.channels_last``): one contiguous row per pixel.
-    """
+def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = None) -> RenderResult:
+    """Scatter the drawn pixels' results into ``(B, C, H, W)`` images (background elsewhere),
+    into the tensors of ``dest`` when given."""
     b, h, w = surf.shape
-    index, depth, pos = surf.index, surf.depth, surf.position
+    index, view, depth, pos = surf.index, surf.view, surf.depth, surf.position
     keep = out["keep"]
-    vals = {k: out[k] for k in ("rgb", "uv", "normal", "albedo", "ao")}
+    vals = {"rgb": out["rgb"], "position": pos, "normal": out["normal"], "uv": out["uv"], "albedo": out["albedo"],
+            "depth": depth[:, None], "ao": out["ao"]}
     if keep is not None:
-        index, depth, pos = index[keep], depth[keep], pos[keep]
+        index, view = index[keep], view[keep]
         vals = {k: v[keep] for k, v in vals.items()}
     dev, dt = depth.device, depth.dtype
-    npix = b * h * w
-
-    def image(v, fill=None):
-        c = v.shape[1]
-        if fill is None:
-            img = torch.zeros(npix, c, dtype=dt, device=dev)
-        else:
-            img = torch.tensor(fill, dtype=dt, device=dev).expand(npix, c).clone()
-        img.index_copy_(0, index, v)
-        return img.view(b, h, w, c).permute(0, 3, 1, 2)
-
-    def single(v):
-        return torch.zeros(npix, dtype=dt, device=dev).index_copy_(0, index, v).view(b, h, w)
-
-    mask = torch.zeros(npix, dtype=torch.bool, device=dev)
-    mask[index] = True
-    mask = mask.view(b, h, w)
-    return RenderResult(rgb=image(vals["rgb"], scene.background), mask=mask, depth=single(depth),
-                        position=image(pos), normal=image(vals["normal"]), uv=image(vals["uv"]),
-                        albedo=image(vals["albedo"]), ao=single(vals["ao"][:, 0]), gbuffer=gb,
-                        coverage=mask.to(dt))
+    hw = h * w
+    pix = index - view * hw  # pixel within its view
+    dest = dest or {}
+    images = {}
+    for name, v in vals.items():
+        c = _FIELDS[name]
+        img = dest.get(name)
+        if img is None:
+            img = torch.empty((b, max(c, 1), h, w) if c else (b, h, w), dtype=dt, device=dev)
+        planes = img.view(b, max(c, 1), hw)
+        for k in range(max(c, 1)):
+            planes[:, k] = scene.background[k] if name == "rgb" else 0
+        flat = planes.view(-1)
+        at = view * (max(c, 1) * hw) + pix
+        for k in range(max(c, 1)):  # channel by channel: contiguous runs, no (N, C) interleaving
+            flat.index_copy_(0, at + k * hw if k else at, v[:, k])
+        images[name] = img
+    mask = dest.get("mask")
+    mask = torch.zeros(b, h, w, dtype=torch.bool, device=dev) if mask is None else mask.fill_(False)
+    mask.view(-1).index_fill_(0, index, True)
+    cov = dest.get("coverage")
+    cov = mask.to(dt) if cov is None else cov.copy_(mask)
+    return RenderResult(mask=mask, coverage=cov, gbuffer=gb, **images)

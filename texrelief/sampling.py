@@ -112,7 +112,8 @@ class PointSampler:
                 grid = torch.cat([grid, grid.new_zeros(per * p - n, 2)])
             out = F.grid_sample(data.expand(p, -1, -1, -1), grid.view(p, per, 1, 2), mode="bilinear",
                                 padding_mode="border", align_corners=False)  # (p, C, per, 1)
-            return out.permute(0, 2, 3, 1).reshape(p * per, c)[:n]
+            # (N, C) as a view of planar (C, N) storage (see texrelief.shading.stack_last)
+            return out.view(p, c, per).transpose(0, 1).reshape(c, p * per)[:, :n].t()
         if self.counts is None or len(self.counts) != data.shape[0]:
             raise ValueError("PointSampler: a per-view map needs the per-view point counts")
         outs, s = [], 0
@@ -120,6 +121,6 @@ class PointSampler:
             if k:
                 g = grid[s:s + k].view(1, k, 1, 2)
                 outs.append(F.grid_sample(data[m:m + 1], g, mode="bilinear", padding_mode="border",
-                                          align_corners=False).view(c, k).t())
+                                          align_corners=False).view(c, k))
             s += k
-        return torch.cat(outs) if outs else uv.new_zeros(0, c)
+        return torch.cat(outs, 1).t() if outs else uv.new_zeros(0, c)

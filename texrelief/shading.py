@@ -11,6 +11,17 @@ from ._compile import maybe_compiled
 NORMAL_MODES = ("flat", "geometry", "map")
 
 
+def stack_last(xs) -> torch.Tensor:
+    """``torch.stack(xs, -1)`` as a view of planar storage ``(C, ...)``.
+
+    torch's CPU kernels vectorise along the innermost dimension of memory only: a
+    ``(N, 3)`` tensor stored point by point runs every elementwise op three values at a
+    time, while the same tensor stored channel by channel (this view) runs it N at a
+    time, and ops on such views keep that layout.
+    """
+    return torch.stack(xs, 0).movedim(0, -1)
+
+
 def normalize3(x: torch.Tensor, eps: float = 1e-30) -> torch.Tensor:
     """``x / |x|`` over the last dimension of size 3, in plain elementwise ops
     (``F.normalize``'s vector norm is several times slower on CPU for 3-vectors)."""
@@ -20,7 +31,7 @@ def normalize3(x: torch.Tensor, eps: float = 1e-30) -> torch.Tensor:
 
 def tbn_to_world(n_t: torch.Tensor) -> torch.Tensor:
     """``n_t.x T + n_t.y B + n_t.z N`` with the flat frame T = +x, B = -z, N = +y."""
-    return torch.stack([n_t[..., 0], n_t[..., 2], -n_t[..., 1]], -1)
+    return stack_last([n_t[..., 0], n_t[..., 2], -n_t[..., 1]])
 
 
 def shading_normal(mode: str, geometry_normal: torch.Tensor, tangent_normal: torch.Tensor | None) -> torch.Tensor:
@@ -33,9 +44,8 @@ def shading_normal(mode: str, geometry_normal: torch.Tensor, tangent_normal: tor
         tangent_normal: ``(..., 3)`` decoded tangent normal (needed for ``map``).
     """
     if mode == "flat":
-        n = torch.zeros_like(geometry_normal)
-        n[..., 1] = 1
-        return n
+        zero = torch.zeros_like(geometry_normal[..., 0])
+        return stack_last([zero, torch.ones_like(zero), zero])
     if mode == "geometry":
         return geometry_normal
     if mode == "map":
@@ -47,7 +57,7 @@ def decode_normal(rgb: torch.Tensor, flip_green: bool = False) -> torch.Tensor:
     """Tangent normal from a sampled map: ``normalize(2 rgb - 1)`` (green negated for DirectX maps)."""
     n = rgb * 2 - 1
     if flip_green:
-        n = torch.stack([n[..., 0], -n[..., 1], n[..., 2]], -1)
+        n = stack_last([n[..., 0], -n[..., 1], n[..., 2]])
     return normalize3(n)
 
 

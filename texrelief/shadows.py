@@ -44,6 +44,7 @@ from typing import Callable
 import torch
 
 from ._checks import TexreliefError
+from .shading import stack_last
 
 __all__ = ["shadow_factor", "tangent_light"]
 
@@ -78,7 +79,7 @@ def tangent_light(kind: str, vector: torch.Tensor, position: torch.Tensor) -> to
     else:
         raise TexreliefError(f"tangent_light(): kind must be point or directional, got {kind!r}")
     d = torch.nn.functional.normalize(d, dim=-1, eps=1e-20)
-    return torch.stack([d[..., 0], -d[..., 2], d[..., 1]], -1)
+    return stack_last([d[..., 0], -d[..., 2], d[..., 1]])
 
 
 def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torch.Tensor, height_fetch: HeightFetch,
