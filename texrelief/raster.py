@@ -33,7 +33,7 @@ from .grid import Heightfield, lattice_clip
 
 EMPTY = torch.iinfo(torch.int64).max
 #: candidate (triangle, pixel) pairs processed at once
-CANDIDATE_CHUNK = 1 << 20
+CANDIDATE_CHUNK = 1 << 18
 
 
 @dataclass(frozen=True)
@@ -102,20 +102,24 @@ def _pixel_box(xmin, xmax, ymin, ymax, h: int, w: int):
 
 
 #: rows of a vertex record (see :func:`_vertex_records`)
-_VX, _VY, _VW, _CLO, _CHI, _RLO, _RHI = range(7)
-_VREC = 7
+_VX, _VY, _VW, _CLO, _CHI, _RLO, _RHI, _FX, _FY = range(9)
+_VREC = 9
+#: rows of a vertex record that the per-triangle set-up reads
+_SETUP_ROWS = 7
 
 
 @maybe_compiled
 def _vertex_records(x, y, ww, h: int, w: int):
-    """``(7, ...)`` record per vertex: clip-space x, y, w and the pixel-centre span it reaches.
+    """``(9, ...)`` record per vertex: clip-space x, y, w, the pixel-centre span it reaches and its
+    pixel coordinates.
 
     Rows ``_CLO, _CHI`` are the first column whose centre is at or right of the vertex and
     the last at or left of it (``ceil`` / ``floor`` of its pixel x, with a small margin, clamped
     to [-1, W]); ``_RLO, _RHI`` the same for rows. A triangle's box of centres is then the min of
     its corners' ``_CLO`` to the max of their ``_CHI``, exactly :func:`_pixel_box` of its
     projected corners. Vertices behind the near plane get an empty span (the box of a triangle
-    crossing the plane is computed from its clipped polygon instead).
+    crossing the plane is computed from its clipped polygon instead). ``_FX, _FY`` are the
+    vertex's position in pixel units (pixel c's centre at ``_FX = c``; 0 behind the near plane).
 
     Records are planar (one row per quantity, vertices along the last dimension): torch's CPU
     kernels vectorise along the innermost dimension only, so every per-triangle and
@@ -130,7 +134,8 @@ def _vertex_records(x, y, ww, h: int, w: int):
     chi = torch.where(front, torch.floor((fx + eps).clamp(-1, w)), torch.full_like(fx, -2))
     rlo = torch.where(front, torch.ceil((fy - eps).clamp(-1, h)), torch.full_like(fy, h + 1))
     rhi = torch.where(front, torch.floor((fy + eps).clamp(-1, h)), torch.full_like(fy, -2))
-    return torch.stack([x, y, ww, clo, chi, rlo, rhi])
+    fr = front.to(fx.dtype)
+    return torch.stack([x, y, ww, clo, chi, rlo, rhi, fx * fr, fy * fr])
 
 
 #: boxes up to 16 x 16 pixels are tested as dense blocks, grouped by these widths and heights
@@ -191,19 +196,19 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     v = [(r[_VX].to(hp), r[_VY].to(hp), r[_VW].to(hp)) for r in (r0, r1, r2)]
     e = [_cross(v[1], v[2]), _cross(v[2], v[0]), _cross(v[0], v[1])]
     det = v[0][0] * e[0][0] + v[0][1] * e[0][1] + v[0][2] * e[0][2]
-    sgn = torch.where(det < 0, -torch.ones_like(det), torch.ones_like(det))
-    t = det.shape[0]
-    rec = torch.empty(_TREC, t, dtype=dt, device=det.device)
+    sgn = 1 - 2 * (det < 0).to(hp)
+    rows = []
     for j in range(3):  # coefficient a, b, c of e0, e1, e2 and of S = e0 + e1 + e2 (in front where > 0)
-        cj = [e[k][j] * sgn for k in range(3)]
-        for k in range(3):
-            rec[4 * j + k] = cj[k]
-        rec[4 * j + 3] = cj[0] + cj[1] + cj[2]
-    ea, eb = rec[0:3], rec[4:7]
-    tie = (ea > 0) | ((ea == 0) & (eb > 0))
-    rec[12:15] = torch.where(tie, torch.full_like(ea, -torch.finfo(dt).tiny), torch.zeros_like(ea))
-    rec[15] = 0
-    rec[_ADET] = det.abs()
+        cj = [(e[k][j] * sgn).to(dt) for k in range(3)]
+        rows += cj + [((e[0][j] + e[1][j] + e[2][j]) * sgn).to(dt)]
+    ea, eb = rows[0:3], rows[4:7]
+    tiny = -torch.finfo(dt).tiny
+    for a, b in zip(ea, eb):  # the tie rule: e_k >= 0 on left/top edges
+        rows.append(((a > 0) | ((a == 0) & (b > 0))).to(dt) * tiny)
+    rows.append(torch.zeros_like(rows[0]))
+    rows.append(det.abs().to(dt))
+    # one stack, not row-by-row writes (which torch.compile turns into a select over every row)
+    rec = torch.stack(rows)
     fr = [r[_VW] >= NEAR for r in (r0, r1, r2)]
     front_any = fr[0] | fr[1] | fr[2]
     crossing = front_any & ~(fr[0] & fr[1] & fr[2])
@@ -370,8 +375,10 @@ def _rasterize_large(rec, irec, h: int, w: int, zbuf: torch.Tensor, candidate_ch
         zbuf.scatter_reduce_(0, pix, key, reduce="amin")
 
 
-#: triangle-views projected at once by :func:`rasterize_grid`
+#: triangles set up at once by :func:`rasterize_grid` (their temporaries stay in cache)
 TRIANGLES_PER_BLOCK = 1 << 16
+#: quad-views of the lattice projected at once
+QUADS_PER_BLOCK = 1 << 18
 
 
 def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK,
@@ -380,38 +387,81 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLE
 
     The grid is streamed in blocks of quad rows, so memory is bounded by the
     block and the image, whatever the grid size. Each lattice vertex is
-    projected once per view, with the span of pixel centres it reaches; a quad
-    whose box holds no pixel centre (most of them on a fine grid) is culled from
-    its corners' spans before any per-triangle set-up.
+    projected once per view, with the span of pixel centres it reaches; a
+    triangle that cannot cover a pixel centre (most of them on a fine grid) is
+    culled from its corners' records before any per-triangle set-up (see
+    :func:`_grid_keep`), and the survivors are set up in blocks of
+    ``triangles_per_block``.
     """
     b, h, w = len(cameras), cameras.height, cameras.width
     mats = cameras.full_matrix().to(hf.y.dtype)
     if zbuf is None:
         zbuf = new_zbuffer(b, h, w, hf.y.device)
     n = hf.n
-    rows = max(1, triangles_per_block // max(1, 2 * n * b))
-    for r0 in range(0, n, rows):
-        r1 = min(n, r0 + rows)
+    max_rows = max(1, QUADS_PER_BLOCK // max(1, n * b))
+    rows = max(1, min(max_rows, triangles_per_block // max(1, 2 * n * b)))
+    pending, count = [], 0
+    # the screen-space pre-test pays where triangles are about a pixel or smaller
+    pretest = 2 * n * n >= h * w // 2
+
+    def flush():
+        if pending:
+            recs = [torch.cat([p[0][k] for p in pending], 1) for k in range(3)]
+            view, tid = torch.cat([p[1] for p in pending]), torch.cat([p[2] for p in pending])
+            for k in range(0, view.shape[0], triangles_per_block):
+                sl = slice(k, k + triangles_per_block)
+                _rasterize_records(*(r[:, sl] for r in recs), view[sl], tid[sl], h, w, zbuf)
+            pending.clear()
+
+    r1 = 0
+    while r1 < n:
+        r0, r1 = r1, min(n, r1 + rows)
         clip = lattice_clip(hf, mats, r0, r1)  # (B, R+1, n+1, 3), planar in memory
-        vrec = _vertex_records(clip[..., 0], clip[..., 1], clip[..., 2], h, w)  # (7, B, R+1, n+1)
-        vic = _grid_keep(vrec, w, h).nonzero()  # (Q, 3): view, quad row in the block, quad column
-        if vic.shape[0] == 0:
+        vrec = _vertex_records(clip[..., 0], clip[..., 1], clip[..., 2], h, w)  # (9, B, R+1, n+1)
+        # 1-D nonzero of the bytes is ~2x faster than the 4-D nonzero of the bools
+        tq = [k.view(torch.uint8).view(-1).nonzero()[:, 0] for k in _grid_keep(vrec, w, h, pretest)]
+        q = torch.cat(tq)  # quad in the block: (view * R + i) * n + j
+        if q.shape[0] == 0:
+            rows = max_rows
             continue
-        view, i, j = vic.unbind(1)
-        flat = vrec.view(_VREC, -1)
-        base = (view * (r1 - r0 + 1) + i) * (n + 1) + j  # v00 of the quad in the block's lattice
-        v00, v01, v10, v11 = (flat.index_select(1, base + o) for o in (0, 1, n + 1, n + 2))
-        q2 = 2 * ((i + r0) * n + j)
-        # the two triangles of each quad (see grid.py): (v00, v01, v10) and (v01, v11, v10)
-        _rasterize_records(torch.cat([v00, v01], 1), torch.cat([v01, v11], 1), torch.cat([v10, v10], 1),
-                           torch.cat([view, view]), torch.cat([q2, q2 + 1]), h, w, zbuf)
+        half = torch.cat([torch.zeros_like(tq[0]), torch.ones_like(tq[1])])
+        vi = q // n
+        j = q - vi * n
+        view = vi // (r1 - r0)
+        i = vi - view * (r1 - r0)
+        base = (vi + view) * (n + 1) + j  # v00 of the quad in the block's lattice: (view (R+1) + i) (n+1) + j
+        # the corners (see grid.py): (v00, v01, v10) for half 0, (v01, v11, v10) for half 1
+        flat = vrec.view(_VREC, -1)[:_SETUP_ROWS]
+        corners = (base + half, base + 1 + half * (n + 1), base + (n + 1))
+        pending.append(([flat.index_select(1, c) for c in corners], view, 2 * ((i + r0) * n + j) + half))
+        count += q.shape[0]
+        if count >= triangles_per_block:
+            flush()
+            count = 0
+        # next block: about triangles_per_block survivors at this block's keep rate (fine grids keep few)
+        rate = q.shape[0] / (2.0 * b * (r1 - r0) * n)
+        rows = max(1, min(max_rows, int(triangles_per_block / max(rate, 1e-3) // (2 * n * b))))
+    flush()
     return zbuf
 
 
+#: relative margin of the screen-space pre-test of :func:`_grid_keep` (the exact test decides
+#: everything within it)
+_PRETEST_MARGIN = 1e-3
+
+
 @maybe_compiled
-def _grid_keep(vrec: torch.Tensor, w: int, h: int) -> torch.Tensor:
-    """``(B, R, n)`` bool: the quad may cover a pixel centre (the box of its four corners' spans
-    holds one, or it crosses the near plane and is left to the exact test)."""
+def _grid_keep(vrec: torch.Tensor, w: int, h: int, pretest: bool = True) -> torch.Tensor:
+    """Two ``(B, R, n)`` bools: triangle half 0 / half 1 of the quad may cover a pixel centre.
+
+    A quad is kept when the box of its four corners' spans holds a centre, or it
+    crosses the near plane (left to the exact test). On fine grids most kept quads
+    hold exactly one centre in their box: each of their two triangles is then
+    tested against that centre in screen space, from the corners' pixel
+    coordinates, and dropped only when it is outside by more than a margin far
+    above float32 rounding -- a conservative cull; the exact homogeneous test
+    decides every triangle kept. ``pretest=False`` skips that step (coarse grids).
+    """
     def corners(row):
         v = vrec[row]
         return v[:, :-1, :-1], v[:, :-1, 1:], v[:, 1:, :-1], v[:, 1:, 1:]
@@ -427,8 +477,34 @@ def _grid_keep(vrec: torch.Tensor, w: int, h: int) -> torch.Tensor:
     f = [x >= NEAR for x in corners(_VW)]
     front_all = f[0] & f[1] & f[2] & f[3]
     front_any = f[0] | f[1] | f[2] | f[3]
-    box = (hi(_CHI).clamp(max=w - 1) >= lo(_CLO).clamp(min=0)) & (hi(_RHI).clamp(max=h - 1) >= lo(_RLO).clamp(min=0))
-    return torch.where(front_all, box, front_any)
+    c0, c1 = lo(_CLO).clamp(min=0), hi(_CHI).clamp(max=w - 1)
+    r0, r1 = lo(_RLO).clamp(min=0), hi(_RHI).clamp(max=h - 1)
+    box = (c1 >= c0) & (r1 >= r0)
+    keep = (front_all & box) | (front_any & ~front_all)
+    if not pretest:
+        return keep, keep
+    # the single centre (c0, r0) of one-centre boxes against each triangle, in pixel units
+    single = front_all & (c1 == c0) & (r1 == r0)
+    dx = [x - c0 for x in corners(_FX)]
+    dy = [y - r0 for y in corners(_FY)]
+    size = [a.abs() + b.abs() for a, b in zip(dx, dy)]
+
+    def edge(a, b):  # > 0 on one side of the edge a -> b; exactly negated for b -> a
+        return dx[a] * dy[b] - dy[a] * dx[b], _PRETEST_MARGIN * size[a] * size[b]
+
+    def outside(edges):  # the centre is clearly on both sides of some edges: not in the triangle
+        pos = neg = None
+        for e, m in edges:
+            p, q = e > m, e < -m
+            pos, neg = (p, q) if pos is None else (pos | p, neg | q)
+        return pos & neg
+
+    e01, e12, e20 = edge(0, 1), edge(1, 2), edge(2, 0)  # triangle (v00, v01, v10)
+    e13, e32 = edge(1, 3), edge(3, 2)  # triangle (v01, v11, v10), sharing v10 -> v01 = -(v01 -> v10)
+    e21 = (-e12[0], e12[1])
+    drop0 = single & outside((e01, e12, e20))
+    drop1 = single & outside((e13, e32, e21))
+    return keep & ~drop0, keep & ~drop1
 
 
 def resolve(zbuf: torch.Tensor, b: int, h: int, w: int):

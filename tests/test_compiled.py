@@ -1,0 +1,24 @@
+"""The opt-in ``torch.compile`` path gives the eager result (same pixels drawn, same values to rounding).
+
+Compilation takes tens of seconds on a small CPU machine, so this is one test over the stages a
+render compiles (rasterizer set-up, candidate tests, fine-grid cull, G-buffer, Phong) with two
+scenes that between them reach every compiled function.
+"""
+import torch
+
+from texrelief import Cameras, Material, Parallax, Scene, render
+
+
+def test_compiled_render_matches_eager():
+    cams = Cameras.orbit(3, elevation=35.0, distance=2.8, width=48, height=40)
+    stones = Material.preset("stones", size=64)
+    scenes = [Scene(material=stones, grid=12),  # coarse: boxes of several pixels
+              Scene(material=stones, grid=90, normal="geometry",  # fine: the screen-space pre-test is on
+                    parallax=Parallax(mode="occlusion", layers=8))]
+    for scene in scenes:
+        eager = render(scene, cams)
+        comp = render(scene, cams, compile=True)
+        assert eager.mask.any() and (~eager.mask).any()
+        assert torch.equal(comp.mask, eager.mask)
+        for f in ("rgb", "depth", "position", "normal", "uv"):
+            assert torch.allclose(getattr(comp, f), getattr(eager, f), atol=1e-4), f
