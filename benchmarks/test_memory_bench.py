@@ -1,7 +1,8 @@
 """Peak memory of a render against the size of what it returns (issue 3, targets 4 and 5).
 
-Each case runs in a fresh subprocess that resets the peak resident set size (Linux
-``/proc/self/clear_refs``) just before ``render()``; ``extra_info`` holds the peak,
+Each case runs in a fresh subprocess that returns its freed heap to the system
+(``malloc_trim``) and resets the peak resident set size (Linux ``/proc/self/clear_refs``)
+just before ``render()``; ``extra_info`` holds the peak,
 the returned buffers, the maps, and ``ratio = peak / (buffers + maps)``. The
 10000x10000 grid and the 64-view 1024x1024 batch run with ``TEXRELIEF_BENCH_HUGE=1``.
 """
@@ -27,6 +28,9 @@ def status(k):
     for line in open("/proc/self/status"):
         if line.startswith(k):
             return int(line.split()[1]) * 1024
+import ctypes, gc
+gc.collect()
+ctypes.CDLL("libc.so.6").malloc_trim(0)  # freed heap pages still resident would hide the render's peak
 open("/proc/self/clear_refs", "w").write("5")
 base = status("VmRSS:")
 res = tr.render(scene, cams)

@@ -118,9 +118,12 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     """
     b, h, w = len(cams), cams.height, cams.width
     dt = hf.y.dtype
-    vrc = (zbuf.view(b, h, w) != EMPTY).nonzero()  # (N, 3): view, row, column (no integer divisions)
-    view, r, c = vrc.unbind(1)
-    index = (view * h + r) * w + c
+    # a 1-D nonzero of bytes (about half the cost of the 3-D nonzero of bools), then view, row, column
+    index = (zbuf != EMPTY).view(torch.uint8).nonzero()[:, 0]
+    view = index // (h * w)
+    r = index - view * (h * w)
+    c = r % w
+    r = r // w
     key = zbuf.index_select(0, index)
     counts = torch.bincount(view, minlength=b).tolist()
     cams = cams.to(dtype=dt)

@@ -119,23 +119,25 @@ def _vertex_records(x, y, ww, h: int, w: int):
     its corners' ``_CLO`` to the max of their ``_CHI``, exactly :func:`_pixel_box` of its
     projected corners. Vertices behind the near plane get an empty span (the box of a triangle
     crossing the plane is computed from its clipped polygon instead). ``_FX, _FY`` are the
-    vertex's position in pixel units (pixel c's centre at ``_FX = c``; 0 behind the near plane).
+    vertex's position in pixel units (pixel c's centre at ``_FX = c``; meaningless behind the
+    near plane).
 
     Records are planar (one row per quantity, vertices along the last dimension): torch's CPU
     kernels vectorise along the innermost dimension only, so every per-triangle and
     per-candidate tensor here keeps the triangles innermost.
     """
     eps = _BOX_EPS
-    front = ww >= NEAR
-    ws = torch.where(front, ww, torch.ones_like(ww))
+    back = (ww < NEAR).to(x.dtype)  # 1 behind the near plane (arithmetic, not torch.where: ~10x cheaper)
+    ws = ww.clamp(min=NEAR)  # = w in front
     fx = ((x / ws + 1) * (w / 2) - 0.5)
     fy = ((1 - y / ws) * (h / 2) - 0.5)
-    clo = torch.where(front, torch.ceil((fx - eps).clamp(-1, w)), torch.full_like(fx, w + 1))
-    chi = torch.where(front, torch.floor((fx + eps).clamp(-1, w)), torch.full_like(fx, -2))
-    rlo = torch.where(front, torch.ceil((fy - eps).clamp(-1, h)), torch.full_like(fy, h + 1))
-    rhi = torch.where(front, torch.floor((fy + eps).clamp(-1, h)), torch.full_like(fy, -2))
-    fr = front.to(fx.dtype)
-    return torch.stack([x, y, ww, clo, chi, rlo, rhi, fx * fr, fy * fr])
+    # behind: pushed past the image, so that min/max over a triangle's corners ignore them
+    bw, bh = back * (w + 2), back * (h + 2)
+    clo = torch.ceil((fx - eps).clamp(-1, w)) + bw
+    chi = torch.floor((fx + eps).clamp(-1, w)) - bw
+    rlo = torch.ceil((fy - eps).clamp(-1, h)) + bh
+    rhi = torch.floor((fy + eps).clamp(-1, h)) - bh
+    return torch.stack([x, y, ww, clo, chi, rlo, rhi, fx, fy])
 
 
 #: boxes up to 16 x 16 pixels are tested as dense blocks, grouped by these widths and heights
@@ -225,10 +227,11 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
 def _classify(nr, nc, ok):
     """Size class of boxes ``nr x nc`` (``_DROPPED`` where empty or not ``ok``)."""
     lut = torch.tensor(_LEVEL_OF, device=nr.device)
-    lw, lh = lut[nc.clamp(0, 17)], lut[nr.clamp(0, 17)]
+    lw, lh = lut.index_select(0, nc.clamp(0, 17)), lut.index_select(0, nr.clamp(0, 17))
     top = len(_LEVELS)
-    cls = torch.where((lw == top) | (lh == top), torch.full_like(lw, _LARGE), lw * top + lh)
-    return torch.where(ok & (nr > 0) & (nc > 0), cls, torch.full_like(cls, _DROPPED))
+    cls = lw * top + lh
+    cls = cls + ((lw == top) | (lh == top)).long() * (_LARGE - cls)  # selects by arithmetic (exact on ints)
+    return cls + (~(ok & (nr > 0) & (nc > 0))).long() * (_DROPPED - cls)
 
 
 def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_offset: int = 0,
@@ -378,7 +381,7 @@ def _rasterize_large(rec, irec, h: int, w: int, zbuf: torch.Tensor, candidate_ch
 #: triangles set up at once by :func:`rasterize_grid` (their temporaries stay in cache)
 TRIANGLES_PER_BLOCK = 1 << 16
 #: quad-views of the lattice projected at once
-QUADS_PER_BLOCK = 1 << 18
+QUADS_PER_BLOCK = 1 << 16
 
 
 def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK,

@@ -20,13 +20,13 @@ from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample
 from .raster import rasterize_grid
 from .sampling import PaddedMap, PointSampler, prepare
 from .scene import Scene
-from .shading import decode_normal, phong, shading_normal
+from .shading import decode_normal, phong, shading_normal, take_rows
 from .shadows import shadow_factor, tangent_light
 
 #: most trilinear taps along a footprint with ``filtering: anisotropic`` (as a 8x anisotropic filter)
 ANISOTROPY = 8
 #: pixels (views x H x W) shaded at once when ``batch_size`` is not given
-PIXELS_PER_CHUNK = 1 << 19
+PIXELS_PER_CHUNK = 1 << 18
 #: bytes per pixel of the returned buffers (rgb, position, normal, albedo 3 each, uv 2, depth, ao,
 #: coverage 1 each, as floats, plus the mask byte)
 _OUT_FLOATS = 17
@@ -378,8 +378,9 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = No
     vals = {"rgb": out["rgb"], "position": pos, "normal": out["normal"], "uv": out["uv"], "albedo": out["albedo"],
             "depth": depth[:, None], "ao": out["ao"]}
     if keep is not None:
-        index, view = index[keep], view[keep]
-        vals = {k: v[keep] for k, v in vals.items()}
+        kept = keep.nonzero()[:, 0]
+        index, view = index.index_select(0, kept), view.index_select(0, kept)
+        vals = {k: take_rows(v, kept) for k, v in vals.items()}
     dev, dt = depth.device, depth.dtype
     hw = h * w
     pix = index - view * hw  # pixel within its view

@@ -22,6 +22,15 @@ def stack_last(xs) -> torch.Tensor:
     return torch.stack(xs, 0).movedim(0, -1)
 
 
+def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[idx]`` for a 1-D long ``idx``, fast for both layouts of ``(N, C)``: a planar view
+    (:func:`stack_last`) is gathered row of channels by row (``index_select`` along its first
+    dimension is ~20x slower there, and boolean indexing ~6x)."""
+    if x.dim() == 2 and x.stride(0) == 1 and x.shape[1] > 1:
+        return x.t().index_select(1, idx).t()
+    return x.index_select(0, idx)
+
+
 def normalize3(x: torch.Tensor, eps: float = 1e-30) -> torch.Tensor:
     """``x / |x|`` over the last dimension of size 3, in plain elementwise ops
     (``F.normalize``'s vector norm is several times slower on CPU for 3-vectors)."""
