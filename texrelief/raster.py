@@ -378,13 +378,21 @@ def _rasterize_large(rec, irec, h: int, w: int, zbuf: torch.Tensor, candidate_ch
         zbuf.scatter_reduce_(0, pix, key, reduce="amin")
 
 
-#: triangles set up at once by :func:`rasterize_grid` (their temporaries stay in cache)
+#: triangles set up at once by :func:`rasterize_grid` on a CPU, per thread (one thread: the
+#: temporaries stay in cache; more threads want more work per op); on CUDA ``1 << 20``
 TRIANGLES_PER_BLOCK = 1 << 16
+
+
+def _triangles_per_block(device) -> int:
+    if torch.device(device).type != "cpu":
+        return 1 << 20
+    threads = torch.get_num_threads()
+    return TRIANGLES_PER_BLOCK if threads <= 1 else TRIANGLES_PER_BLOCK * 2 * threads
 #: quad-views of the lattice projected at once
 QUADS_PER_BLOCK = 1 << 16
 
 
-def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLES_PER_BLOCK,
+def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = None,
                    zbuf: torch.Tensor | None = None) -> torch.Tensor:
     """Z-buffer ``(B * H * W,)`` int64 of the grid for every camera.
 
@@ -394,9 +402,10 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int = TRIANGLE
     triangle that cannot cover a pixel centre (most of them on a fine grid) is
     culled from its corners' records before any per-triangle set-up (see
     :func:`_grid_keep`), and the survivors are set up in blocks of
-    ``triangles_per_block``.
+    ``triangles_per_block`` (default: see :data:`TRIANGLES_PER_BLOCK`).
     """
     b, h, w = len(cameras), cameras.height, cameras.width
+    triangles_per_block = triangles_per_block or _triangles_per_block(hf.y.device)
     mats = cameras.full_matrix().to(hf.y.dtype)
     if zbuf is None:
         zbuf = new_zbuffer(b, h, w, hf.y.device)

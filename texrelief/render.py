@@ -25,8 +25,10 @@ from .shadows import shadow_factor, tangent_light
 
 #: most trilinear taps along a footprint with ``filtering: anisotropic`` (as a 8x anisotropic filter)
 ANISOTROPY = 8
-#: pixels (views x H x W) shaded at once when ``batch_size`` is not given
+#: pixels (views x H x W) shaded at once on a CPU when ``batch_size`` is not given (working set
+#: in cache, peak memory under 2x the returned buffers); on CUDA :data:`PIXELS_PER_CHUNK_CUDA`
 PIXELS_PER_CHUNK = 1 << 18
+PIXELS_PER_CHUNK_CUDA = 1 << 22
 #: bytes per pixel of the returned buffers (rgb, position, normal, albedo 3 each, uv 2, depth, ao,
 #: coverage 1 each, as floats, plus the mask byte)
 _OUT_FLOATS = 17
@@ -78,7 +80,8 @@ def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=tor
     per chunk does not fit.
     """
     hw = cameras.height * cameras.width
-    bs = min(batch_size or max(1, PIXELS_PER_CHUNK // hw), len(cameras))
+    per_chunk = PIXELS_PER_CHUNK if cameras.eye.device.type == "cpu" else PIXELS_PER_CHUNK_CUDA
+    bs = min(batch_size or max(1, per_chunk // hw), len(cameras))
     if max_memory is None:
         return bs
     while bs > 1 and estimate_memory(scene, cameras, bs, dtype)["total"] > max_memory:
