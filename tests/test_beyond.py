@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from texrelief import Cameras, Light, Material, Parallax, Phong, Scene, render, scene_from_dict
+from texrelief import Cameras, Light, Material, Parallax, Phong, Scene, TexreliefError, render, scene_from_dict
 from texrelief.gbuffer import grid_surface
 from texrelief.grid import Heightfield
 from texrelief.raster import rasterize_grid
@@ -156,3 +156,48 @@ def test_several_lights_add_up_and_directional_lights():
     want = 0.3 * l[1] * torch.tensor([0.2, 0.3, 0.4], dtype=F64)
     got = flat_d.rgb.permute(0, 2, 3, 1)[flat_d.mask]
     assert torch.allclose(got, want.expand_as(got), atol=1e-12)
+
+
+def _pom_scene(layers, min_layers=None, mode="occlusion"):
+    g = torch.Generator().manual_seed(7)
+    h = torch.nn.functional.interpolate(torch.rand(1, 1, 6, 6, generator=g, dtype=F64), size=(32, 32),
+                                        mode="bicubic", align_corners=False).clamp(0, 1)[0]
+    mat = Material.from_tensors(albedo=checker(32, 4), height=h, dtype=F64)
+    return Scene(material=mat, grid=4, displace=False, height_scale=0.15,
+                 parallax=Parallax(mode=mode, layers=layers, min_layers=min_layers))
+
+
+@pytest.mark.parametrize("mode", ["steep", "occlusion", "relief"])
+def test_adaptive_layers_top_down_is_the_fixed_count_min_layers(mode):
+    """Seen straight from above |v_t.z| = 1 at the image centre and n = min_layers there: the
+    adaptive march equals a fixed march with layers = min_layers where the count rounds to it."""
+    cams = Cameras.look_at((0, 3, 0), (0, 0, 0), (0, 0, -1), TOP_FOV, 40, 40, dtype=F64)
+    adaptive = render(_pom_scene(32, 8, mode), cams)
+    fixed8 = render(_pom_scene(8, None, mode), cams)
+    fixed32 = render(_pom_scene(32, None, mode), cams)
+    # |v_t.z| > 0.98 within the central 16x16 pixels (ray within 11 degrees of the normal):
+    # n = round(32 - 24 |v_t.z|) = 8 there
+    c = slice(12, 28)
+    assert torch.allclose(adaptive.uv[..., c, c], fixed8.uv[..., c, c], atol=1e-12)
+    assert not torch.equal(adaptive.uv[..., c, c], fixed32.uv[..., c, c])  # 8 layers there, not 32
+
+
+def test_adaptive_layers_default_off_and_equal_counts_change_nothing():
+    cams = Cameras.orbit(2, elevation=30.0, distance=2.5, width=40, height=32, dtype=F64)
+    fixed = render(_pom_scene(16), cams)
+    same = render(_pom_scene(16, 16), cams)
+    assert torch.equal(fixed.rgb, same.rgb) and torch.equal(fixed.mask, same.mask)
+    # grazing pixels keep more layers than steep ones: the result lies between min and max counts
+    adaptive = render(_pom_scene(16, 4), cams)
+    assert not torch.equal(adaptive.uv, fixed.uv)
+
+
+def test_min_layers_key_and_errors():
+    s, cams = scene_from_dict({"parallax": {"mode": "occlusion", "layers": 32, "min_layers": 8}})
+    assert s.parallax.min_layers == 8
+    from texrelief import scene_to_dict
+    assert scene_to_dict(s, cams)["parallax"]["min_layers"] == 8
+    with pytest.raises(TexreliefError, match="parallax.min_layers"):
+        scene_from_dict({"parallax": {"mode": "occlusion", "layers": 16, "min_layers": 17}})
+    with pytest.raises(TexreliefError, match="parallax.min_layers"):
+        scene_from_dict({"parallax": {"mode": "occlusion", "min_layers": 0}})

@@ -51,16 +51,25 @@ def offset(uv, v_t, height: HeightFetch, scale: float, divide: bool = True) -> t
     return uv + scale * h * d
 
 
-def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str = "none") -> torch.Tensor:
+def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str = "none",
+          min_layers: int | None = None) -> torch.Tensor:
     """Steep (``refine='none'``), occlusion (``'linear'``) and relief (``'bisect'``) parallax.
 
     The ray is sampled at heights ``H_k = s (1 - k / n)``, k = 0..n, at
     ``uv_k = uv + H_k d`` with ``d = v_t.xy / (2 v_t.z)``; the first k where
     ``H_k <= s h(uv_k)`` is the hit (k = n, the base, always hits; a hit at
     k = 0 is kept as is). Fixed-count masked iterations keep the batch vectorised.
+
+    ``min_layers`` (< ``layers``) makes n a per-pixel count adapting to the view angle
+    (Tatarchuk): ``n = round(layers + (min_layers - layers) |v_t.z|)``; the loop still runs
+    up to ``layers`` samples, each pixel forced to hit at its own k = n, and stops once every
+    pixel has hit.
     """
     d = _per_height(v_t)
     n = int(layers)
+    per_pixel = min_layers is not None and int(min_layers) < n
+    if per_pixel:  # (..., 1) layer count of each pixel, as a float (exact small integers)
+        n_px = torch.round(n + (int(min_layers) - n) * v_t[..., 2:3].detach().abs().clamp(max=1))
     tol = _HIT_ULPS * torch.finfo(uv.dtype).eps * (scale.detach() if isinstance(scale, torch.Tensor) else scale)
     found = torch.zeros(uv.shape[:-1] + (1,), dtype=torch.bool, device=uv.device)
     h_hit = torch.zeros(uv.shape[:-1] + (1,), dtype=uv.dtype, device=uv.device)  # ray height H_k at the hit
@@ -69,10 +78,13 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     gap_at_hit = torch.zeros_like(h_hit)        # recorded at the hit: the gap below (<= 0)
     first = torch.zeros_like(found)             # the hit is at k = 0
     for k in range(n + 1):
-        hk = scale * (1.0 - k / n)
+        hk = scale * (1.0 - k / n_px).clamp(min=0) if per_pixel else scale * (1.0 - k / n)
         surf = scale * height(uv + hk * d)
         gap = hk - surf
-        hit = (gap <= tol) if k < n else torch.ones_like(found)
+        if per_pixel:
+            hit = (gap <= tol) | (k >= n_px)
+        else:
+            hit = (gap <= tol) if k < n else torch.ones_like(found)
         new = hit & ~found
         # each record is written once, at the hit: adding new * value (new 0 or 1, values finite) is
         # exact, and ~10x cheaper than torch.where on CPUs
@@ -88,7 +100,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
             break
     if refine == "none":
         return uv + h_hit * d
-    step = scale / n
+    step = scale / n_px if per_pixel else scale / n
     h_above = h_hit + step
     if refine == "linear":
         denom = gap_at_prev - gap_at_hit
@@ -138,8 +150,9 @@ def _implicit_gradient(hstar, lo, hi, uv, d, height, scale):
     return h0 + (g - g.detach())
 
 
-def parallax_uv(mode: str, uv, v_t, height: HeightFetch, scale: float, layers: int = 32) -> torch.Tensor:
-    """Dispatch on the SCENE.md ``parallax.mode``."""
+def parallax_uv(mode: str, uv, v_t, height: HeightFetch, scale: float, layers: int = 32,
+                min_layers: int | None = None) -> torch.Tensor:
+    """Dispatch on the SCENE.md ``parallax.mode`` (``min_layers``: see :func:`march`)."""
     if mode == "none":
         return uv
     if mode == "offset":
@@ -147,11 +160,11 @@ def parallax_uv(mode: str, uv, v_t, height: HeightFetch, scale: float, layers: i
     if mode == "offset_limited":
         return offset(uv, v_t, height, scale, divide=False)
     if mode == "steep":
-        return march(uv, v_t, height, scale, layers, "none")
+        return march(uv, v_t, height, scale, layers, "none", min_layers)
     if mode == "occlusion":
-        return march(uv, v_t, height, scale, layers, "linear")
+        return march(uv, v_t, height, scale, layers, "linear", min_layers)
     if mode == "relief":
-        return march(uv, v_t, height, scale, layers, "bisect")
+        return march(uv, v_t, height, scale, layers, "bisect", min_layers)
     raise ValueError(f"parallax mode: expected one of {', '.join(MODES)}, got {mode!r}")
 
 

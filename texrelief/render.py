@@ -339,7 +339,8 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     height = PointSampler(_take(prep.height, sl), surf.counts)
     if mode != "none":
         v_t = tangent_view(eye, surf.position)
-        uv = parallax_uv(mode, uv, v_t, height, scale=scene.height_scale, layers=scene.parallax.layers)
+        uv = parallax_uv(mode, uv, v_t, height, scale=scene.height_scale, layers=scene.parallax.layers,
+                         min_layers=scene.parallax.min_layers)
         if scene.parallax.discard:
             keep = inside_unit_square(uv)
     maps = {}

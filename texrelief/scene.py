@@ -59,11 +59,18 @@ class Light:
 @dataclass(frozen=True)
 class Parallax:
     """``mode`` one of none, offset, offset_limited, steep, occlusion, relief; ``layers``
-    the ray samples of the marching modes; ``discard`` drops pixels whose uv' leaves [0, 1]^2."""
+    the ray samples of the marching modes; ``discard`` drops pixels whose uv' leaves [0, 1]^2.
+
+    ``min_layers`` (beyond SCENE.md, None by default: every pixel marches ``layers``): the
+    layer count adapts to the view angle as in Tatarchuk's POM, ``n = round(layers +
+    (min_layers - layers) |v_t.z|)`` -- ``min_layers`` seen from straight above, ``layers`` at
+    grazing angles -- in fixed-count masked iterations that stop once every pixel has hit.
+    """
 
     mode: str = "none"
     layers: int = 32
     discard: bool = True
+    min_layers: int | None = None
 
 
 @dataclass(frozen=True)
@@ -118,6 +125,8 @@ class Scene:
         check_choice(self.normal, "normal", NORMAL_MODES)
         check_choice(self.parallax.mode, "parallax.mode", PARALLAX_MODES)
         check_int(self.parallax.layers, "parallax.layers", lo=1, hi=4096)
+        if self.parallax.min_layers is not None:
+            check_int(self.parallax.min_layers, "parallax.min_layers", lo=1, hi=self.parallax.layers)
         if self.displace and self.parallax.mode != "none":
             raise SceneError(f"displace: true cannot be combined with parallax.mode '{self.parallax.mode}' "
                              "(parallax works on the flat surface; set displace to false or parallax.mode to none)")
@@ -196,10 +205,13 @@ def scene_from_dict(d: Any, base_dir=None, device=None, dtype=torch.float32, mat
         displace = check_bool(displace, "displace")
     normal = check_choice(d.get("normal", "map"), "normal", NORMAL_MODES)
     ao = check_bool(d.get("ao", True), "ao")
-    p = check_keys(d.get("parallax", {}), "parallax", ("mode", "layers", "discard"))
+    p = check_keys(d.get("parallax", {}), "parallax", ("mode", "layers", "discard", "min_layers"))
+    layers = check_int(p.get("layers", 32), "parallax.layers", lo=1, hi=4096)
+    min_layers = p.get("min_layers")
     parallax = Parallax(mode=check_choice(p.get("mode", "none"), "parallax.mode", PARALLAX_MODES),
-                        layers=check_int(p.get("layers", 32), "parallax.layers", lo=1, hi=4096),
-                        discard=check_bool(p.get("discard", True), "parallax.discard"))
+                        layers=layers, discard=check_bool(p.get("discard", True), "parallax.discard"),
+                        min_layers=None if min_layers is None else
+                        check_int(min_layers, "parallax.min_layers", lo=1, hi=layers))
     if "light" in d and "lights" in d:
         raise SceneError("light and lights: give one or the other (lights replaces light)")
     if "lights" in d:
@@ -328,7 +340,9 @@ def scene_to_dict(scene: Scene, cameras: Cameras, material: dict | None = None) 
     d.update({"grid": scene.grid, "height_scale": float(scene.height_scale), "displace": scene.displaced,
               "normal": scene.normal, "ao": scene.ao,
               "parallax": {"mode": scene.parallax.mode, "layers": scene.parallax.layers,
-                           "discard": scene.parallax.discard}})
+                           "discard": scene.parallax.discard,
+                           **({} if scene.parallax.min_layers is None else
+                              {"min_layers": scene.parallax.min_layers})}})
     if len(scene.lights) == 1 and scene.lights[0].type == "point":
         d["light"] = {"position": [float(x) for x in scene.lights[0].position],
                       "color": [float(x) for x in scene.lights[0].color]}
