@@ -83,13 +83,16 @@ def gl_extra(r):
             "lp_num_threads": os.environ.get("LP_NUM_THREADS"), "depth_bits": r.depth_bits, "size": SIZE}
 
 
-def test_texrelief_default_scene(benchmark, one_thread, stones):
-    """texrelief.render of the default scene, 16 views at 256x256, one thread."""
+@pytest.mark.parametrize("compile_", [False, True] if os.environ.get("TEXRELIEF_BENCH_COMPILE") == "1" else [False],
+                         ids=lambda c: "compiled" if c else "eager")
+def test_texrelief_default_scene(benchmark, one_thread, stones, compile_):
+    """texrelief.render of the default scene, 16 views at 256x256, one thread (eager, and compiled
+    with ``TEXRELIEF_BENCH_COMPILE=1``)."""
     benchmark.group = "peers-default-256"
     scene, cams = Scene(material=stones), orbit()
     log = []
-    run_views(benchmark, cpu_timed(lambda: render(scene, cams), log), VIEWS, one_thread, rounds=3,
-              renderer="texrelief", size=SIZE)
+    run_views(benchmark, cpu_timed(lambda: render(scene, cams, compile=compile_), log), VIEWS, one_thread,
+              rounds=3, renderer="texrelief", size=SIZE, compile=compile_)
     record_cpu(benchmark, log)
 
 
