@@ -15,7 +15,8 @@ grid (render times measured); 7 Phong alone vs normal mapping; 8 and 9 without v
 with the AO map (whole view, zoom on the darkest area); 11 no parallax vs
 ``offset``; 12 simple parallax at a grazing angle; 13 without vs with the
 division by v_z; 14 without vs with discard; 15 (beyond the report) ``steep``,
-``occlusion`` and ``relief`` next to the true displaced geometry.
+``occlusion`` and ``relief`` next to the true displaced geometry. The containers and the
+image composition are in :mod:`texrelief.panels`; the study and its text in :mod:`texrelief.study`.
 """
 from __future__ import annotations
 
@@ -24,7 +25,6 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -32,9 +32,11 @@ import torch
 from ._checks import TexreliefError
 from .cameras import Cameras
 from .materials import Material
-from .output import atomic_dir, contact_sheet, to_uint8, write_png
+from .output import atomic_dir, write_png
+from .panels import Figure, FigureSet, Panel, compose, rgb_image, write_docs_copies
 from .render import RenderResult, render
-from .scene import Parallax, Scene, scene_to_dict
+from .scene import Parallax, Scene
+from .study import describe_findings, describe_method
 
 #: parallax height scale of figures 11-15 and of the study (world units; see texrelief.study)
 PARALLAX_SCALE = 0.1
@@ -49,90 +51,7 @@ TOP_EYE = (0.0, 1.8, 1.6)
 SIDE_EYE, SIDE_TARGET = (2.2, 0.9, 0.9), (0.0, 0.05, 0.0)
 
 
-@dataclass
-class Panel:
-    """One rendered panel: its scene, cameras (one view), preset, and what was rendered.
-
-    ``result`` is kept only with ``make_figures(keep_results=True)``.
-    """
-
-    key: str
-    label: str
-    scene: Scene
-    cameras: Cameras
-    preset: str
-    json_file: str = ""
-    seconds: float = 0.0
-    result: RenderResult | None = None
-
-    def scene_dict(self, texture_size: int | None = None) -> dict:
-        mat = {"preset": self.preset}
-        if texture_size is not None:
-            mat["size"] = int(texture_size)
-        return scene_to_dict(self.scene, self.cameras, material=mat)
-
-
-@dataclass
-class Figure:
-    """One figure: its file, caption and panels (``cols`` panels per row)."""
-
-    key: str
-    number: str
-    title: str
-    caption: str
-    panels: list
-    cols: int = 2
-    file: str = ""
-    facts: dict = field(default_factory=dict)
-    #: derived images shown after the panels, ``(label, (H, W, 3) float image)`` (no scene file)
-    extras: list = field(default_factory=list)
-
-
-@dataclass
-class FigureSet:
-    """What :func:`make_figures` wrote: the figures, the study, ``index.md``, the time taken."""
-
-    out_dir: str
-    figures: list
-    study: object | None
-    index: str
-    seconds: float
-
-    def figure(self, key: str) -> Figure:
-        for f in self.figures:
-            if f.key == key or f.number == key:
-                return f
-        raise KeyError(key)
-
-    @property
-    def files(self) -> list:
-        out = [f.file for f in self.figures] + [p.json_file for f in self.figures for p in f.panels]
-        if self.study is not None:
-            out += ["parallax_error.png", "parallax_error.json"]
-        return out + ["index.md"]
-
-
 # ----------------------------------------------------------------------------- helpers
-
-def _rgb(result: RenderResult, i: int = 0) -> np.ndarray:
-    return result.rgb[i].permute(1, 2, 0).detach().cpu().double().numpy()
-
-
-def _labelled(img: np.ndarray, label: str) -> np.ndarray:
-    """The panel with its label written in the top-left corner (white on a dark band)."""
-    from PIL import Image, ImageDraw, ImageFont
-    im = Image.fromarray(to_uint8(img))
-    d = ImageDraw.Draw(im)
-    size = max(10, im.height // 24)
-    try:
-        font = ImageFont.load_default(size=size)
-    except TypeError:  # Pillow < 10.1
-        font = ImageFont.load_default()
-    x0, y0, x1, y1 = d.textbbox((6, 4), label, font=font)
-    d.rectangle((0, 0, x1 + 6, y1 + 4), fill=(0, 0, 0))
-    d.text((6, 4), label, fill=(255, 255, 255), font=font)
-    return np.asarray(im)
-
 
 def _render_synced(scene: Scene, cams: Cameras):
     t0 = time.perf_counter()
@@ -309,7 +228,7 @@ class _Maker:
                 f"ao < 0.5, {100 * zfacts['open']:.0f}% where ao >= 0.8), as in the report's Fig. 9.")
 
         def diff(x, y):
-            return ("difference x5", np.clip(5 * (_rgb(x.result) - _rgb(y.result)), 0, 1))
+            return ("difference x5", np.clip(5 * (rgb_image(x.result) - rgb_image(y.result)), 0, 1))
         return [Figure("fig08_ambient_occlusion", "8", "Without vs with the AO map", cap8, [a, b], cols=3,
                        facts=facts, extras=[diff(a, b)]),
                 Figure("fig09_ambient_occlusion_zoom", "9", "AO, zoom on a dark area", cap9, [za, zb], cols=3,
@@ -397,95 +316,6 @@ class _Maker:
                       facts={"discarded": n})
 
 
-def _study_text(st) -> str:
-    """What the study's numbers show, written from the numbers."""
-    def v(metric, p, m, e):
-        return st.value(metric, p, m, e)
-    low = min(st.elevations)
-    e10 = 10.0 if 10.0 in st.elevations else low
-    pre = st.presets[0]
-    lines = []
-    has = set(st.modes)
-    if {"offset", "offset_limited"} <= has:
-        better = [e for e in st.elevations for p in st.presets
-                  if v("uv_mean", p, "offset", e) <= v("uv_mean", p, "offset_limited", e) + 1e-9]
-        n_all = len(st.elevations) * len(st.presets)
-        rough = [e for e in st.elevations for p in st.presets
-                 if v("uv_jump", p, "offset", e) > v("uv_jump", p, "offset_limited", e)]
-        ratios = [v("uv_jump", p, "offset", e) / v("uv_jump", p, "offset_limited", e)
-                  for e in st.elevations for p in st.presets if e < 30]
-        ratio_txt = f"; below 30° by {min(ratios):.1f}x to {max(ratios):.1f}x" if ratios else ""
-        psnrs = [v("psnr", pre, m, e) for m in ("offset", "offset_limited") for e in st.elevations if e < 80]
-        lines.append(
-            f"**The division by v_z is right, and it is also what makes the leaks worse.** With the division "
-            f"(`offset`) the mean uv error against the true geometry is smaller than without it (`offset_limited`) "
-            f"in {len(better)} of the {n_all} (preset, elevation) cases: on {pre} at {e10:g}° it is "
-            f"{v('uv_mean', pre, 'offset', e10):.0f} texels against {v('uv_mean', pre, 'offset_limited', e10):.0f}, "
-            f"at {low:g}° {v('uv_mean', pre, 'offset', low):.0f} against "
-            f"{v('uv_mean', pre, 'offset_limited', low):.0f}, and its PSNR is "
-            f"{v('psnr', pre, 'offset', e10):.1f} dB against {v('psnr', pre, 'offset_limited', e10):.1f} dB. The "
-            f"theory is not at fault: a relief of height H seen at elevation e meets the base H / tan e away, and "
-            f"only the division gives that distance. But the error of `offset` is concentrated, not spread: "
-            f"its 90th percentile is {v('uv_p90', pre, 'offset', e10):.0f} texels for a median of "
-            f"{v('uv_median', pre, 'offset', e10):.0f}, and the error jumps by "
-            f"{v('uv_jump', pre, 'offset', e10):.1f} texels on average from one pixel to the next, against "
-            f"{v('uv_jump', pre, 'offset_limited', e10):.1f} without the division (larger with it in {len(rough)} "
-            f"of the {n_all} cases{ratio_txt}). Those jumps are the leaks the report saw.")
-        if psnrs:
-            lines[-1] += (f" PSNR is a blunter measure: on {pre} both variants stay between {min(psnrs):.0f} and "
-                          f"{max(psnrs):.0f} dB up to {max(e for e in st.elevations if e < 80):g}°: much of the "
-                          f"squared error comes from the minority of pixels whose lookup lands on the wrong "
-                          f"material (a joint instead of a brick or a stone, or the reverse), and both variants "
-                          f"have those.")
-        lines.append(
-            "Why: eq. 7 reads the height at the *unshifted* uv, the point where the ray meets the base plane, not "
-            "where it meets the relief. On a plateau that is the right height and the division gives the exact "
-            "shift; next to a height step (every mortar joint, every stone border) it is the height of the wrong "
-            "place, and the error of the shift is s Δh / (2 tan e) in uv: it grows as 1/v_z, and it switches on and "
-            "off from pixel to pixel as the unshifted uv crosses the step. Without the division the shift is "
-            "bounded by s h / 2 whatever the angle (the \"offset limiting\" of Welsh 2004): every pixel is shifted "
-            "too little, by a smoothly varying amount, so the texture looks flatter but stays in one piece. So "
-            "neither the report's algorithm nor the theory needs to be at fault: a correct eq. 7 (texrelief's) "
-            "leaks in the same way, and what the report expected of the division, fewer artefacts, is what offset "
-            "limiting is for, and what the division gives up. Neither variant is usable at grazing angles: both "
-            "errors grow roughly as 1 / tan e as the view gets lower.")
-    if {"relief", "steep", "occlusion"} <= has:
-        step = st.texture_size * st.height_scale / st.layers / (2 * math.tan(math.radians(e10)))
-        step_low = st.texture_size * st.height_scale / st.layers / (2 * math.tan(math.radians(low)))
-        lines.append(
-            f"Ray marching fixes it: `steep`, `occlusion` and `relief` follow the view ray through the height "
-            f"field until it goes below the surface, so they read the height where the ray really is. At "
-            f"{e10:g}° on {pre} the mean uv error is {v('uv_mean', pre, 'steep', e10):.1f} (steep: one of its "
-            f"{st.layers} layers is {step:.1f} texels of shift there), {v('uv_mean', pre, 'occlusion', e10):.2f} "
-            f"(occlusion) and {v('uv_mean', pre, 'relief', e10):.2f} texels (relief), for a PSNR of "
-            f"{v('psnr', pre, 'relief', e10):.1f} dB with relief against {v('psnr', pre, 'offset', e10):.1f} dB "
-            f"with offset. At {low:g}° relief is at {v('uv_mean', pre, 'relief', low):.1f} texels on average "
-            f"(median {v('uv_median', pre, 'relief', low):.2f}): a layer is {step_low:.0f} texels there, and a few "
-            f"rays step over a thin feature.")
-    if 90.0 in st.elevations:
-        worst = max(v("uv_mean", p, m, 90.0) for p in st.presets for m in st.modes)
-        lines.append(f"Seen from above (90°) every mode agrees with the truth: the largest mean uv error is "
-                     f"{worst:.2f} texel.")
-    return "\n\n".join(lines)
-
-
-def _study_method(st) -> str:
-    return (f"For each preset ({', '.join(st.presets)}, {st.texture_size}x{st.texture_size} maps) and each view "
-            f"elevation, every parallax mode on the flat surface is compared with the ground truth: the same "
-            f"relief as real geometry, the height map displacing a {st.grid}x{st.grid} grid, with the same normal "
-            f"map (so the shading normal is the same function of uv in both), the AO map and a directional light "
-            f"(so a pixel's shading depends only on its uv: the true point and the base point are on the same view "
-            f"ray, hence have the same view vector). Height scale {st.height_scale} (the SCENE.md default 0.2 "
-            f"would make a 5° ray enter the relief more than the square's width before the base), "
-            f"{st.layers} layers, no discard, {st.dtype}. The camera is far away (8 units, narrow field of view, "
-            f"{st.size} pixels wide) so all of a view sees the surface at about the same elevation. Compared: the "
-            f"pixels both renders cover whose view ray enters the relief through its top inside the square (the "
-            f"truth is one tile with open sides). *uv error* = |uv' − uv_true| × {st.texture_size} (texels); "
-            f"*jump* = mean |Δ(uv error)| between neighbouring pixels (texels; 0 for an error that is a smooth "
-            f"shift, large for a torn texture); PSNR by `kornia.metrics.psnr` over those pixels. `none` is the "
-            f"flat texture without parallax, for reference. Time: {st.seconds:.0f} s.")
-
-
 def _write_index(path, figures, st, seconds, size) -> None:
     from . import __version__
     out = ["# texrelief: the report, figure by figure", "",
@@ -502,18 +332,12 @@ def _write_index(path, figures, st, seconds, size) -> None:
                 "**Parallax error against view elevation**, one line per mode: mean uv error and its jump "
                 "between neighbouring pixels (texels, log scale), and PSNR against the true displaced geometry "
                 "(numbers in [parallax_error.json](parallax_error.json)).", "",
-                _study_text(st), "", "### How it is measured", "", _study_method(st), ""]
+                describe_findings(st), "", "### How it is measured", "", describe_method(st), ""]
         for p in st.presets:
             out += [f"### {p}", "", "uv error mean / 90th percentile / jump (texels), PSNR:", "",
                     st.table_markdown(p), ""]
     with open(path, "w") as fh:
         fh.write("\n".join(out))
-
-
-def _compose(fig: Figure) -> np.ndarray:
-    imgs = [_labelled(_rgb(p.result), p.label) for p in fig.panels]
-    imgs += [_labelled(img, label) for label, img in fig.extras]
-    return contact_sheet(imgs, cols=min(fig.cols, len(imgs)), gap=4, background=255)
 
 
 FIGURE_KEYS = ("4", "5", "7", "8", "9", "11", "12", "13", "14", "15")
@@ -590,7 +414,7 @@ def make_figures(out_dir, size: int = 384, fine_grid: int = 1000, texture_size: 
     with atomic_dir(out_dir) as tmp:
         for f in figs:
             f.file = f"{f.key}.png"
-            write_png(os.path.join(tmp, f.file), _compose(f))
+            write_png(os.path.join(tmp, f.file), compose(f))
             for p in f.panels:
                 p.json_file = f"{f.key}.{p.key}.json"
                 with open(os.path.join(tmp, p.json_file), "w") as fh:
@@ -608,25 +432,6 @@ def make_figures(out_dir, size: int = 384, fine_grid: int = 1000, texture_size: 
     if docs_dir is not None:
         write_docs_copies(fs, docs_dir)
     return fs
-
-
-def write_docs_copies(fs: FigureSet, docs_dir, max_width: int = 800, colors: int = 256) -> list:
-    """Small copies of the figures and the plot for the README: figures at most ``max_width`` wide,
-    all as palette PNGs of ``colors`` colours. Returns the paths written."""
-    from PIL import Image
-    os.makedirs(docs_dir, exist_ok=True)
-    names = [f.file for f in fs.figures] + (["parallax_error.png"] if fs.study is not None else [])
-    out = []
-    for n in names:
-        with Image.open(os.path.join(fs.out_dir, n)) as im:
-            im = im.convert("RGB")
-            if im.width > max_width and n != "parallax_error.png":  # the plot keeps its size (line art)
-                im = im.resize((max_width, max(1, round(im.height * max_width / im.width))), Image.LANCZOS)
-            im = im.quantize(colors=colors, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
-            p = os.path.join(docs_dir, n)
-            im.save(p, optimize=True)
-            out.append(p)
-    return out
 
 
 # ----------------------------------------------------------------------------- command line

@@ -269,6 +269,96 @@ class StudyResult:
         plt.close(fig)
 
 
+def describe_findings(st: StudyResult) -> str:
+    """What the study's numbers show, written from the numbers."""
+    def v(metric, p, m, e):
+        return st.value(metric, p, m, e)
+    low = min(st.elevations)
+    e10 = 10.0 if 10.0 in st.elevations else low
+    pre = st.presets[0]
+    lines = []
+    has = set(st.modes)
+    if {"offset", "offset_limited"} <= has:
+        better = [e for e in st.elevations for p in st.presets
+                  if v("uv_mean", p, "offset", e) <= v("uv_mean", p, "offset_limited", e) + 1e-9]
+        n_all = len(st.elevations) * len(st.presets)
+        rough = [e for e in st.elevations for p in st.presets
+                 if v("uv_jump", p, "offset", e) > v("uv_jump", p, "offset_limited", e)]
+        ratios = [v("uv_jump", p, "offset", e) / v("uv_jump", p, "offset_limited", e)
+                  for e in st.elevations for p in st.presets if e < 30]
+        ratio_txt = f"; below 30° by {min(ratios):.1f}x to {max(ratios):.1f}x" if ratios else ""
+        psnrs = [v("psnr", pre, m, e) for m in ("offset", "offset_limited") for e in st.elevations if e < 80]
+        lines.append(
+            f"**The division by v_z is right, and it is also what makes the leaks worse.** With the division "
+            f"(`offset`) the mean uv error against the true geometry is smaller than without it (`offset_limited`) "
+            f"in {len(better)} of the {n_all} (preset, elevation) cases: on {pre} at {e10:g}° it is "
+            f"{v('uv_mean', pre, 'offset', e10):.0f} texels against {v('uv_mean', pre, 'offset_limited', e10):.0f}, "
+            f"at {low:g}° {v('uv_mean', pre, 'offset', low):.0f} against "
+            f"{v('uv_mean', pre, 'offset_limited', low):.0f}, and its PSNR is "
+            f"{v('psnr', pre, 'offset', e10):.1f} dB against {v('psnr', pre, 'offset_limited', e10):.1f} dB. The "
+            f"theory is not at fault: a relief of height H seen at elevation e meets the base H / tan e away, and "
+            f"only the division gives that distance. But the error of `offset` is concentrated, not spread: "
+            f"its 90th percentile is {v('uv_p90', pre, 'offset', e10):.0f} texels for a median of "
+            f"{v('uv_median', pre, 'offset', e10):.0f}, and the error jumps by "
+            f"{v('uv_jump', pre, 'offset', e10):.1f} texels on average from one pixel to the next, against "
+            f"{v('uv_jump', pre, 'offset_limited', e10):.1f} without the division (larger with it in {len(rough)} "
+            f"of the {n_all} cases{ratio_txt}). Those jumps are the leaks the report saw.")
+        if psnrs:
+            lines[-1] += (f" PSNR is a blunter measure: on {pre} both variants stay between {min(psnrs):.0f} and "
+                          f"{max(psnrs):.0f} dB up to {max(e for e in st.elevations if e < 80):g}°: much of the "
+                          f"squared error comes from the minority of pixels whose lookup lands on the wrong "
+                          f"material (a joint instead of a brick or a stone, or the reverse), and both variants "
+                          f"have those.")
+        lines.append(
+            "Why: eq. 7 reads the height at the *unshifted* uv, the point where the ray meets the base plane, not "
+            "where it meets the relief. On a plateau that is the right height and the division gives the exact "
+            "shift; next to a height step (every mortar joint, every stone border) it is the height of the wrong "
+            "place, and the error of the shift is s Δh / (2 tan e) in uv: it grows as 1/v_z, and it switches on and "
+            "off from pixel to pixel as the unshifted uv crosses the step. Without the division the shift is "
+            "bounded by s h / 2 whatever the angle (the \"offset limiting\" of Welsh 2004): every pixel is shifted "
+            "too little, by a smoothly varying amount, so the texture looks flatter but stays in one piece. So "
+            "neither the report's algorithm nor the theory needs to be at fault: a correct eq. 7 (texrelief's) "
+            "leaks in the same way, and what the report expected of the division, fewer artefacts, is what offset "
+            "limiting is for, and what the division gives up. Neither variant is usable at grazing angles: both "
+            "errors grow roughly as 1 / tan e as the view gets lower.")
+    if {"relief", "steep", "occlusion"} <= has:
+        step = st.texture_size * st.height_scale / st.layers / (2 * math.tan(math.radians(e10)))
+        step_low = st.texture_size * st.height_scale / st.layers / (2 * math.tan(math.radians(low)))
+        lines.append(
+            f"Ray marching fixes it: `steep`, `occlusion` and `relief` follow the view ray through the height "
+            f"field until it goes below the surface, so they read the height where the ray really is. At "
+            f"{e10:g}° on {pre} the mean uv error is {v('uv_mean', pre, 'steep', e10):.1f} (steep: one of its "
+            f"{st.layers} layers is {step:.1f} texels of shift there), {v('uv_mean', pre, 'occlusion', e10):.2f} "
+            f"(occlusion) and {v('uv_mean', pre, 'relief', e10):.2f} texels (relief), for a PSNR of "
+            f"{v('psnr', pre, 'relief', e10):.1f} dB with relief against {v('psnr', pre, 'offset', e10):.1f} dB "
+            f"with offset. At {low:g}° relief is at {v('uv_mean', pre, 'relief', low):.1f} texels on average "
+            f"(median {v('uv_median', pre, 'relief', low):.2f}): a layer is {step_low:.0f} texels there, and a few "
+            f"rays step over a thin feature.")
+    if 90.0 in st.elevations:
+        worst = max(v("uv_mean", p, m, 90.0) for p in st.presets for m in st.modes)
+        lines.append(f"Seen from above (90°) every mode agrees with the truth: the largest mean uv error is "
+                     f"{worst:.2f} texel.")
+    return "\n\n".join(lines)
+
+
+def describe_method(st: StudyResult) -> str:
+    """How the study measures, written from its settings (for ``index.md``)."""
+    return (f"For each preset ({', '.join(st.presets)}, {st.texture_size}x{st.texture_size} maps) and each view "
+            f"elevation, every parallax mode on the flat surface is compared with the ground truth: the same "
+            f"relief as real geometry, the height map displacing a {st.grid}x{st.grid} grid, with the same normal "
+            f"map (so the shading normal is the same function of uv in both), the AO map and a directional light "
+            f"(so a pixel's shading depends only on its uv: the true point and the base point are on the same view "
+            f"ray, hence have the same view vector). Height scale {st.height_scale} (the SCENE.md default 0.2 "
+            f"would make a 5° ray enter the relief more than the square's width before the base), "
+            f"{st.layers} layers, no discard, {st.dtype}. The camera is far away (8 units, narrow field of view, "
+            f"{st.size} pixels wide) so all of a view sees the surface at about the same elevation. Compared: the "
+            f"pixels both renders cover whose view ray enters the relief through its top inside the square (the "
+            f"truth is one tile with open sides). *uv error* = |uv' − uv_true| × {st.texture_size} (texels); "
+            f"*jump* = mean |Δ(uv error)| between neighbouring pixels (texels; 0 for an error that is a smooth "
+            f"shift, large for a torn texture); PSNR by `kornia.metrics.psnr` over those pixels. `none` is the "
+            f"flat texture without parallax, for reference. Time: {st.seconds:.0f} s.")
+
+
 def _finite(x):
     if isinstance(x, float) and not math.isfinite(x):
         return None
