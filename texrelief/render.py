@@ -20,7 +20,7 @@ from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample
 from .raster import rasterize_grid
 from .sampling import PaddedMap, PointSampler, prepare
 from .scene import Scene
-from .shading import decode_normal, phong, shading_normal, take_rows
+from .shading import shade_pixels, take_rows
 from .shadows import shadow_factor, tangent_light
 
 #: most trilinear taps along a footprint with ``filtering: anisotropic`` (as a 8x anisotropic filter)
@@ -357,8 +357,6 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
             maps[name] = vals[:, c0:c0 + c]
     albedo = maps["albedo"]
     ao = maps.get("ao")
-    tn = decode_normal(maps["normal"], prep.flip_green) if "normal" in maps else None
-    n = shading_normal(scene.normal, surf.normal, tn)
     ph = scene.phong
     lights = [lt.as_shading() for lt in scene.lights]
     vis = None
@@ -366,8 +364,8 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
         h_at = scene.height_scale * height(uv)[:, 0]
         vis = [shadow_factor(uv, h_at, tangent_light(k, v, surf.position), height, scene.height_scale,
                              scene.shadows.layers, scene.shadows.softness)[:, None] for k, v, _ in lights]
-    rgb = phong(surf.position, n, albedo, eye, lights, ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model,
-                visibility=vis)
+    rgb, n = shade_pixels(scene.normal, surf.normal, maps.get("normal"), prep.flip_green, surf.position, albedo,
+                          eye, lights, ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model, visibility=vis)
     if ao is None:
         ao = torch.ones_like(albedo[:, :1])
     return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}

@@ -127,3 +127,15 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
         diffuse = diffuse + col * (kd * ndl.clamp(0, 1))
         spec = spec + col * (ks * _power(base.clamp(0, 1), shininess))
     return ((ia + diffuse) * albedo + spec).clamp(0, 1)
+
+
+@maybe_compiled
+def shade_pixels(normal_mode: str, geometry_normal, normal_rgb, flip_green: bool, position, albedo, eye, lights,
+                 ka, kd, ks, shininess, ao=None, model="phong", visibility=None):
+    """Shading normal (decoded map through the TBN frame, or geometry / flat) and Phong in one
+    function, so that ``compile=True`` fuses them. Returns ``(rgb, normal)``, each ``(..., 3)``."""
+    tn = decode_normal(normal_rgb, flip_green) if normal_rgb is not None else None
+    n = shading_normal(normal_mode, geometry_normal, tn)
+    rgb = phong.eager(position, n, albedo, eye, lights, ka, kd, ks, shininess, ao=ao, model=model,
+                      visibility=visibility)
+    return rgb, n
