@@ -1,0 +1,89 @@
+"""Where a render's time goes: ms per view of each stage (not a benchmark; a profiling aid).
+
+    python benchmarks/stages.py                      # default scene, 16 views at 256x256, 1 thread
+    python benchmarks/stages.py --grid 1000 --size 512 --views 4 --threads 2 --compile
+
+Stages, timed separately on one chunk holding every view (median of 5 after a warm-up):
+``prep`` (padded maps, heightfield), ``raster`` (z-buffer), ``surface`` (G-buffer of the drawn
+pixels), ``shade`` (parallax, map fetches, Phong), ``assemble`` (images); then ``render`` as a whole
+(chunked as render() chunks). The raster line is split into the per-triangle set-up, the dense
+candidate tests and the rest.
+"""
+import argparse
+import statistics
+import time
+
+import torch
+
+from texrelief import Cameras, Material, Parallax, Scene, render
+from texrelief import raster as R
+from texrelief._compile import compiling
+from texrelief.gbuffer import grid_surface
+from texrelief.render import _assemble, _Prepared, _flush_denormals, shade
+
+
+def median_ms(fn, views, rounds=5):
+    fn()
+    times = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1000 / views, out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--grid", type=int, default=100)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--views", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--parallax", default="none", help="parallax mode (on the flat bricks preset)")
+    ap.add_argument("--compile", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.parallax == "none":
+        scene = Scene(material=Material.preset("stones"), grid=args.grid)
+    else:
+        scene = Scene(material=Material.preset("bricks"), grid=args.grid, displace=False,
+                      parallax=Parallax(mode=args.parallax, layers=32))
+    cams = Cameras.orbit(args.views, elevation=40.0, distance=3.2, azimuth0=20.0, width=args.size, height=args.size)
+    nv = args.views
+    sl = slice(0, nv)
+    cpu = torch.device("cpu")
+    split = {"setup": 0.0, "dense": 0.0}
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            split[name] += time.perf_counter() - t0
+            return out
+        return wrapper
+
+    with _flush_denormals(), compiling(args.compile):
+        t, prep = median_ms(lambda: _Prepared(scene, cpu, torch.float32), nv)
+        print(f"prep      {t:8.2f} ms/view")
+        t, z = median_ms(lambda: R.rasterize_grid(prep.hf, cams), nv)
+        print(f"raster    {t:8.2f} ms/view")
+        setup, dense = R._setup, R._dense_keys
+        R._setup, R._dense_keys = timed("setup", setup), timed("dense", dense)
+        try:
+            R.rasterize_grid(prep.hf, cams)  # one more pass, timing its parts
+        finally:
+            R._setup, R._dense_keys = setup, dense
+        print(f"  set-up  {split['setup'] * 1000 / nv:8.2f}   dense candidates {split['dense'] * 1000 / nv:8.2f}   "
+              f"(one pass)")
+        derivatives = scene.filtering != "bilinear"
+        t, surf = median_ms(lambda: grid_surface(prep.hf, prep.vnormals, cams, z, derivatives=derivatives), nv)
+        print(f"surface   {t:8.2f} ms/view   ({surf.index.numel() / nv:.0f} drawn pixels per view)")
+        t, out = median_ms(lambda: shade(scene, prep, cams, surf, sl), nv)
+        print(f"shade     {t:8.2f} ms/view")
+        t, _ = median_ms(lambda: _assemble(scene, surf, out, None), nv)
+        print(f"assemble  {t:8.2f} ms/view")
+    t, _ = median_ms(lambda: render(scene, cams, compile=args.compile), nv)
+    print(f"render    {t:8.2f} ms/view   ({'compiled' if args.compile else 'eager'}, {args.threads} thread(s))")
+
+
+if __name__ == "__main__":
+    main()
