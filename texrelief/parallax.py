@@ -79,22 +79,12 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     first = torch.zeros_like(found)             # the hit is at k = 0
     for k in range(n + 1):
         hk = scale * (1.0 - k / n_px).clamp(min=0) if per_pixel else scale * (1.0 - k / n)
-        surf = scale * height(uv + hk * d)
-        gap = hk - surf
-        if per_pixel:
-            hit = (gap <= tol) | (k >= n_px)
-        else:
-            hit = (gap <= tol) if k < n else torch.ones_like(found)
-        new = hit & ~found
-        # each record is written once, at the hit: adding new * value (new 0 or 1, values finite) is
-        # exact, and ~10x cheaper than torch.where on CPUs
-        newf = new.to(h_hit.dtype)
-        h_hit = h_hit + newf * hk
-        gap_at_prev = torch.addcmul(gap_at_prev, newf, gap_prev)
-        gap_at_hit = torch.addcmul(gap_at_hit, newf, gap)
+        surf = height(uv + hk * d)
+        force = (k >= n_px) if per_pixel else None
+        gap, new, found, h_hit, gap_at_prev, gap_at_hit = _record_hit(
+            hk, surf, scale, tol, k == n, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit)
         if k == 0:
             first = new
-        found = found | hit
         gap_prev = gap
         if k % 8 == 7 and bool(found.all()):
             break
@@ -121,6 +111,27 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         raise ValueError(f"march(): unknown refine {refine!r}")
     hstar = torch.where(first, h_hit, hstar)
     return uv + hstar * d
+
+
+def _record_hit(hk, surf, scale, tol, last: bool, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit):
+    """One sample of the march: the gap ``H_k - s h``, the hit test (forced at the base, or where
+    ``force``), and the records of the first hit. Each record is written once: adding
+    ``new * value`` (new 0 or 1, values finite) is exact and ~10x cheaper than torch.where on CPUs.
+    (Not compiled: a compiled call per layer costs more than it fuses, and a Python-float ``hk``
+    makes torch.compile specialise on each layer's value.)"""
+    gap = hk - scale * surf
+    if last:
+        hit = torch.ones_like(found)
+    else:
+        hit = gap <= tol
+        if force is not None:
+            hit = hit | force
+    new = hit & ~found
+    newf = new.to(h_hit.dtype)
+    h_hit = h_hit + newf * hk
+    gap_at_prev = torch.addcmul(gap_at_prev, newf, gap_prev)
+    gap_at_hit = torch.addcmul(gap_at_hit, newf, gap)
+    return gap, new, found | hit, h_hit, gap_at_prev, gap_at_hit
 
 
 def _wants_grad(uv, v_t, scale, height) -> bool:

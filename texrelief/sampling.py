@@ -13,6 +13,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from ._compile import maybe_compiled
+
 
 class PaddedMap(NamedTuple):
     """A map ready for :func:`sample`: ``data (M, C, h + 2, w + 2)`` wrap-padded."""
@@ -35,6 +37,7 @@ def prepare(tex: torch.Tensor) -> PaddedMap:
     return PaddedMap(data.contiguous(), h, w)
 
 
+@maybe_compiled
 def uv_to_grid(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """grid_sample coordinates (align_corners=False) of ``uv`` in a wrap-padded h x w map."""
     u = uv[..., 0]
