@@ -159,6 +159,13 @@ def _render(args) -> int:
         torch.cuda.synchronize(device)
     from .render import available_memory
     budget = parse_size(args.max_memory) if args.max_memory else available_memory(device) // 2
+    compile_s = None
+    if args.compile:  # compile on two views first (torch.compile specialises sizes of 1), so that the
+        t0 = time.perf_counter()  # line below times the rendering alone
+        render(scene, cams[:2], batch_size=args.batch, max_memory=budget, compile=True)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = render(scene, cams, batch_size=args.batch, max_memory=budget, compile=args.compile)
     if device.type == "cuda":
@@ -173,7 +180,8 @@ def _render(args) -> int:
             with open(os.path.join(tmp, "scene.json"), "w") as f:
                 json.dump(d, f, indent=2)
     n = len(cams)
-    print(f"rendered {n} views in {dt:.3f} s ({1000 * dt / n:.1f} ms/view)")
+    print(f"rendered {n} views in {dt:.3f} s ({1000 * dt / n:.1f} ms/view)"
+          + (f" after {compile_s:.1f} s of compilation" if compile_s is not None else ""))
     return 0
 
 
