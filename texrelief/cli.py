@@ -60,7 +60,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("scene", nargs="?", help="scene file (JSON); omitted: the built-in default")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder (created; files are replaced atomically)")
     r.add_argument("--batch", type=int, default=None, metavar="N",
-                   help="views rendered at once (default: about 512K pixels per batch, fewer under --max-memory)")
+                   help="views rendered at once (default: about 256K pixels per batch on a CPU, 4M on CUDA, "
+                        "fewer under --max-memory)")
     r.add_argument("--device", default="cpu", help="torch device, e.g. cpu, cuda, cuda:1 (default cpu)")
     r.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="compute precision")
     r.add_argument("--contact-sheet", action="store_true", help="also write contact_sheet.png for a scene file")

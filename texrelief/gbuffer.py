@@ -131,7 +131,7 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     ty = torch.tan(torch.deg2rad(cams.fov_y) / 2)
     tx = ty * (w / h)
     # per-view constants, one row each, repeated over the view's pixels (contiguous runs: no gather)
-    per_view = torch.cat([cams.eye, tx[:, None] * right, ty[:, None] * up, -back, tx[:, None], ty[:, None]], 1)
+    per_view = torch.cat([cams.eye, tx[:, None] * right, ty[:, None] * up, -back], 1)
     pv = per_pixel(per_view, counts).t()
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
@@ -154,8 +154,8 @@ def _surface(r, c, key, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int
              dx: float = 0.0, dy: float = 0.0, derivatives: bool = False):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring).
 
-    ``pv (14, N)``: per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2),
-    forward, tan(fov_x / 2), tan(fov_y / 2).
+    ``pv (12, N)``: per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2) and
+    forward.
     """
     dt = yf.dtype
     tid = key & 0xFFFFFFFF

@@ -88,16 +88,26 @@ def _near_clipped_box(tri: torch.Tensor):
 _BOX_EPS = 1e-3
 
 
-def _pixel_box(xmin, xmax, ymin, ymax, h: int, w: int):
-    """Rows/cols ``r0, nr, c0, nc`` of the pixel centres in an NDC box (``nr, nc <= 0``: none).
+def _pixel_coords(xn, yn, h: int, w: int):
+    """NDC to pixel units: pixel c's centre at x_ndc = 2 (c + 0.5) / W - 1 maps to c, row r's at
+    y_ndc = 1 - 2 (r + 0.5) / H to r."""
+    return (xn + 1) * (w / 2) - 0.5, (1 - yn) * (h / 2) - 0.5
 
-    Pixel c has its centre at x_ndc = 2 (c + 0.5) / W - 1; row r at y_ndc = 1 - 2 (r + 0.5) / H.
-    """
-    eps = _BOX_EPS
-    c0 = torch.ceil(((xmin + 1) * (w / 2) - 0.5 - eps).clamp(-1, w)).long().clamp(0, w - 1)
-    c1 = torch.floor(((xmax + 1) * (w / 2) - 0.5 + eps).clamp(-1, w)).long().clamp(max=w - 1)
-    r0 = torch.ceil(((1 - ymax) * (h / 2) - 0.5 - eps).clamp(-1, h)).long().clamp(0, h - 1)
-    r1 = torch.floor(((1 - ymin) * (h / 2) - 0.5 + eps).clamp(-1, h)).long().clamp(max=h - 1)
+
+def _centre_span(f, n: int):
+    """The first and last pixel centre at or after / at or before pixel coordinate ``f`` (a small
+    margin keeps centres on the line; the edge functions decide exactly), clamped to [-1, n]."""
+    return torch.ceil((f - _BOX_EPS).clamp(-1, n)), torch.floor((f + _BOX_EPS).clamp(-1, n))
+
+
+def _pixel_box(xmin, xmax, ymin, ymax, h: int, w: int):
+    """Rows/cols ``r0, nr, c0, nc`` of the pixel centres in an NDC box (``nr, nc <= 0``: none)."""
+    fx0, fy1 = _pixel_coords(xmin, ymax, h, w)
+    fx1, fy0 = _pixel_coords(xmax, ymin, h, w)
+    c0 = _centre_span(fx0, w)[0].long().clamp(0, w - 1)
+    c1 = _centre_span(fx1, w)[1].long().clamp(max=w - 1)
+    r0 = _centre_span(fy1, h)[0].long().clamp(0, h - 1)
+    r1 = _centre_span(fy0, h)[1].long().clamp(max=h - 1)
     return r0, r1 - r0 + 1, c0, c1 - c0 + 1
 
 
@@ -126,17 +136,13 @@ def _vertex_records(x, y, ww, h: int, w: int):
     kernels vectorise along the innermost dimension only, so every per-triangle and
     per-candidate tensor here keeps the triangles innermost.
     """
-    eps = _BOX_EPS
     back = (ww < NEAR).to(x.dtype)  # 1 behind the near plane (arithmetic, not torch.where: ~10x cheaper)
     ws = ww.clamp(min=NEAR)  # = w in front
-    fx = ((x / ws + 1) * (w / 2) - 0.5)
-    fy = ((1 - y / ws) * (h / 2) - 0.5)
+    fx, fy = _pixel_coords(x / ws, y / ws, h, w)
+    (clo, chi), (rlo, rhi) = _centre_span(fx, w), _centre_span(fy, h)
     # behind: pushed past the image, so that min/max over a triangle's corners ignore them
     bw, bh = back * (w + 2), back * (h + 2)
-    clo = torch.ceil((fx - eps).clamp(-1, w)) + bw
-    chi = torch.floor((fx + eps).clamp(-1, w)) - bw
-    rlo = torch.ceil((fy - eps).clamp(-1, h)) + bh
-    rhi = torch.floor((fy + eps).clamp(-1, h)) - bh
+    clo, chi, rlo, rhi = clo + bw, chi - bw, rlo + bh, rhi - bh
     return torch.stack([x, y, ww, clo, chi, rlo, rhi, fx, fy])
 
 
@@ -412,7 +418,7 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     n = hf.n
     max_rows = max(1, QUADS_PER_BLOCK // max(1, n * b))
     rows = max(1, min(max_rows, triangles_per_block // max(1, 2 * n * b)))
-    pending, count = [], 0
+    pending = []  # (corner records, view, id) of survivors not yet set up
     # the screen-space pre-test pays where triangles are about a pixel or smaller
     pretest = 2 * n * n >= h * w // 2
 
@@ -446,10 +452,8 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
         flat = vrec.view(_VREC, -1)[:_SETUP_ROWS]
         corners = (base + half, base + 1 + half * (n + 1), base + (n + 1))
         pending.append(([flat.index_select(1, c) for c in corners], view, 2 * ((i + r0) * n + j) + half))
-        count += q.shape[0]
-        if count >= triangles_per_block:
+        if sum(p[1].shape[0] for p in pending) >= triangles_per_block:
             flush()
-            count = 0
         # next block: about triangles_per_block survivors at this block's keep rate (fine grids keep few)
         rate = q.shape[0] / (2.0 * b * (r1 - r0) * n)
         rows = max(1, min(max_rows, int(triangles_per_block / max(rate, 1e-3) // (2 * n * b))))
@@ -463,7 +467,7 @@ _PRETEST_MARGIN = 1e-3
 
 
 @maybe_compiled
-def _grid_keep(vrec: torch.Tensor, w: int, h: int, pretest: bool = True) -> torch.Tensor:
+def _grid_keep(vrec: torch.Tensor, w: int, h: int, pretest: bool = True) -> tuple:
     """Two ``(B, R, n)`` bools: triangle half 0 / half 1 of the quad may cover a pixel centre.
 
     A quad is kept when the box of its four corners' spans holds a centre, or it

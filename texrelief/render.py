@@ -199,7 +199,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         scene: the :class:`~texrelief.scene.Scene` (its material's device and dtype by default).
         cameras: B views; the material must have 1 or B elements.
         device, dtype: override the material's.
-        batch_size: views rendered at once (default: about 1M pixels per chunk).
+        batch_size: views rendered at once (default: :data:`PIXELS_PER_CHUNK` pixels per chunk
+            on a CPU, :data:`PIXELS_PER_CHUNK_CUDA` on CUDA).
         keep_gbuffer: also return the raw G-buffer.
         progress: optional callable ``progress(done_views, total_views)``.
         compile: run the hot stages through ``torch.compile`` (see :mod:`texrelief._compile`;
@@ -237,9 +238,7 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         if batch_size >= b:
             return _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer)
         # the whole result, allocated once; each chunk of views is assembled straight into its slice
-        h, w = cameras.height, cameras.width
-        out = {f: torch.empty((b, c, h, w) if c else (b, h, w), dtype=torch.bool if f == "mask" else dtype,
-                              device=device) for f, c in _FIELDS.items()}
+        out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in _FIELDS}
         gb = None
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
@@ -250,7 +249,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
                     out[f][sl] = getattr(part, f)
             if keep_gbuffer:
                 if gb is None:
-                    gb = {k: _empty_like_batch(getattr(part.gbuffer, k), b) for k in GBuffer.__dataclass_fields__}
+                    parts = {k: getattr(part.gbuffer, k) for k in GBuffer.__dataclass_fields__}
+                    gb = {k: t.new_empty((b,) + tuple(t.shape[1:])) for k, t in parts.items()}
                 for k in gb:
                     gb[k][sl] = getattr(part.gbuffer, k)
             del part
@@ -264,12 +264,12 @@ _FIELDS = {"rgb": 3, "mask": 0, "depth": 0, "position": 3, "normal": 3, "uv": 2,
            "coverage": 0}
 
 
-def _empty_like_batch(t: torch.Tensor, b: int) -> torch.Tensor:
-    """An uninitialised ``(b, ...)`` tensor with ``t``'s trailing shape, dtype, device and memory layout."""
-    shape = (b,) + tuple(t.shape[1:])
-    if t.dim() == 4 and not t.is_contiguous() and t.is_contiguous(memory_format=torch.channels_last):
-        return torch.empty(shape, dtype=t.dtype, device=t.device, memory_format=torch.channels_last)
-    return torch.empty(shape, dtype=t.dtype, device=t.device)
+def _new_image(name: str, b: int, h: int, w: int, dtype, device) -> torch.Tensor:
+    """An uninitialised image of field ``name``: ``(B, C, H, W)``, or ``(B, H, W)`` for a single
+    channel (bool for the mask)."""
+    c = _FIELDS[name]
+    return torch.empty((b, c, h, w) if c else (b, h, w), dtype=torch.bool if name == "mask" else dtype,
+                       device=device)
 
 
 def sample_offsets(samples: int) -> list:
@@ -389,16 +389,16 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = No
     dest = dest or {}
     images = {}
     for name, v in vals.items():
-        c = _FIELDS[name]
         img = dest.get(name)
         if img is None:
-            img = torch.empty((b, max(c, 1), h, w) if c else (b, h, w), dtype=dt, device=dev)
-        planes = img.view(b, max(c, 1), hw)
-        for k in range(max(c, 1)):
+            img = _new_image(name, b, h, w, dt, dev)
+        nc = max(_FIELDS[name], 1)
+        planes = img.view(b, nc, hw)
+        for k in range(nc):
             planes[:, k] = scene.background[k] if name == "rgb" else 0
         flat = planes.view(-1)
-        at = view * (max(c, 1) * hw) + pix
-        for k in range(max(c, 1)):  # channel by channel: contiguous runs, no (N, C) interleaving
+        at = view * (nc * hw) + pix
+        for k in range(nc):  # channel by channel: contiguous runs, no (N, C) interleaving
             flat.index_copy_(0, at + k * hw if k else at, v[:, k])
         images[name] = img
     mask = dest.get("mask")
