@@ -6,8 +6,8 @@
 Stages, timed separately on one chunk holding every view (median of 5 after a warm-up):
 ``prep`` (padded maps, heightfield), ``raster`` (z-buffer), ``surface`` (G-buffer of the drawn
 pixels), ``shade`` (parallax, map fetches, Phong), ``assemble`` (images); then ``render`` as a whole
-(chunked as render() chunks). The raster line is split into the per-triangle set-up, the dense
-candidate tests and the rest.
+(chunked as render() chunks). The raster line is split into the lattice cull (``_grid_keep``),
+the per-triangle set-up (with the number of triangles that reach it) and the dense candidate tests.
 """
 import argparse
 import statistics
@@ -51,13 +51,15 @@ def main():
     nv = args.views
     sl = slice(0, nv)
     cpu = torch.device("cpu")
-    split = {"setup": 0.0, "dense": 0.0}
+    split = {"keep": 0.0, "setup": 0.0, "dense": 0.0, "triangles": 0}
 
     def timed(name, fn):
         def wrapper(*a, **k):
             t0 = time.perf_counter()
             out = fn(*a, **k)
             split[name] += time.perf_counter() - t0
+            if name == "setup":
+                split["triangles"] += a[0].shape[1]
             return out
         return wrapper
 
@@ -66,14 +68,15 @@ def main():
         print(f"prep      {t:8.2f} ms/view")
         t, z = median_ms(lambda: R.rasterize_grid(prep.hf, cams), nv)
         print(f"raster    {t:8.2f} ms/view")
-        setup, dense = R._setup, R._dense_keys
-        R._setup, R._dense_keys = timed("setup", setup), timed("dense", dense)
+        keep, setup, dense = R._grid_keep, R._setup, R._dense_keys
+        R._grid_keep, R._setup, R._dense_keys = timed("keep", keep), timed("setup", setup), timed("dense", dense)
         try:
             R.rasterize_grid(prep.hf, cams)  # one more pass, timing its parts
         finally:
-            R._setup, R._dense_keys = setup, dense
-        print(f"  set-up  {split['setup'] * 1000 / nv:8.2f}   dense candidates {split['dense'] * 1000 / nv:8.2f}   "
-              f"(one pass)")
+            R._grid_keep, R._setup, R._dense_keys = keep, setup, dense
+        print(f"  cull {split['keep'] * 1000 / nv:8.2f}   set-up {split['setup'] * 1000 / nv:8.2f} "
+              f"({split['triangles'] / nv:.0f} triangles per view)   dense candidates "
+              f"{split['dense'] * 1000 / nv:8.2f}   (one pass)")
         derivatives = scene.filtering != "bilinear"
         t, surf = median_ms(lambda: grid_surface(prep.hf, prep.vnormals, cams, z, derivatives=derivatives), nv)
         print(f"surface   {t:8.2f} ms/view   ({surf.index.numel() / nv:.0f} drawn pixels per view)")
