@@ -6,7 +6,8 @@
 Stages, timed separately on one chunk holding every view (median of 5 after a warm-up):
 ``prep`` (padded maps, heightfield), ``raster`` (z-buffer), ``surface`` (G-buffer of the drawn
 pixels), ``shade`` (parallax, map fetches, Phong), ``assemble`` (images); then ``render`` as a whole
-(chunked as render() chunks). The raster line is split into the lattice cull (``_grid_keep``),
+(chunked as render() chunks). The raster line is split into the lattice cull (``_quad_keep``, fine grids),
+the per-triangle classes (``_grid_classes``),
 the per-triangle set-up (with the number of triangles that reach it) and the dense candidate tests.
 """
 import argparse
@@ -51,7 +52,7 @@ def main():
     nv = args.views
     sl = slice(0, nv)
     cpu = torch.device("cpu")
-    split = {"keep": 0.0, "setup": 0.0, "dense": 0.0, "triangles": 0}
+    split = {"keep": 0.0, "classes": 0.0, "setup": 0.0, "dense": 0.0, "triangles": 0}
 
     def timed(name, fn):
         def wrapper(*a, **k):
@@ -68,13 +69,16 @@ def main():
         print(f"prep      {t:8.2f} ms/view")
         t, z = median_ms(lambda: R.rasterize_grid(prep.hf, cams), nv)
         print(f"raster    {t:8.2f} ms/view")
-        keep, setup, dense = R._grid_keep, R._setup, R._dense_keys
-        R._grid_keep, R._setup, R._dense_keys = timed("keep", keep), timed("setup", setup), timed("dense", dense)
+        parts = {"keep": "_quad_keep", "classes": "_grid_classes", "setup": "_setup", "dense": "_dense_keys"}
+        saved = {k: getattr(R, f) for k, f in parts.items()}
+        for k, f in parts.items():
+            setattr(R, f, timed(k, saved[k]))
         try:
             R.rasterize_grid(prep.hf, cams)  # one more pass, timing its parts
         finally:
-            R._grid_keep, R._setup, R._dense_keys = keep, setup, dense
-        print(f"  cull {split['keep'] * 1000 / nv:8.2f}   set-up {split['setup'] * 1000 / nv:8.2f} "
+            for k, f in parts.items():
+                setattr(R, f, saved[k])
+        print(f"  cull {split['keep'] * 1000 / nv:8.2f}   classes {split['classes'] * 1000 / nv:8.2f}   set-up {split['setup'] * 1000 / nv:8.2f} "
               f"({split['triangles'] / nv:.0f} triangles per view)   dense candidates "
               f"{split['dense'] * 1000 / nv:8.2f}   (one pass)")
         derivatives = scene.filtering != "bilinear"

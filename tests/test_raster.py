@@ -210,3 +210,28 @@ def test_float32_fine_grid_has_no_holes():
     inner, nb = m32[1:-1, 1:-1], m32[:-2, 1:-1] & m32[2:, 1:-1] & m32[1:-1, :-2] & m32[1:-1, 2:]
     assert int((~inner & nb).sum()) == 0  # no isolated holes
     assert (m32 == m64).float().mean() > 0.999
+
+
+@pytest.mark.parametrize("n,size,eye", [(12, (40, 30), (0.4, 1.6, 2.2)),  # coarse: dense blocks, large boxes
+                                        (160, (64, 48), (0.2, 1.3, 1.9)),  # fine: cull + screen-space pre-test
+                                        (30, (48, 40), (0.1, 0.05, 0.6)),  # eye near the surface: near-plane crossings
+                                        (8, (64, 48), (0.1, 0.05, 0.6))])  # the same, coarse
+def test_grid_path_equals_the_generic_triangle_path(n, size, eye, device):
+    """rasterize_grid (lattice cull, pre-test, per-class blocks) writes exactly the z-buffer of the
+    generic per-triangle path fed the same clip-space corners."""
+    from texrelief.grid import lattice_clip
+    from texrelief.raster import new_zbuffer, rasterize_clip, rasterize_grid as zgrid
+    w, h = size
+    g = torch.Generator().manual_seed(n)
+    hf = Heightfield(n, (torch.rand(1, n + 1, n + 1, generator=g) * 0.25).to(device))
+    eyes = [eye, (-1.3, 1.2, 1.4), (1.9, 0.9, -0.8), (0.0, 2.6, 0.3)]
+    cams = Cameras.look_at(eyes, (0, 0, 0), fov_y=60, width=w, height=h, device=device)
+    clip = lattice_clip(hf, cams.full_matrix().to(hf.y.dtype), 0, n)  # (B, n+1, n+1, 3)
+    ci, cj = triangle_corners(n, torch.arange(2 * n * n, device=device))
+    tri = clip[:, ci, cj]  # (B, T, 3, 3)
+    ref = new_zbuffer(len(cams), h, w, device)
+    rasterize_clip(tri, h, w, ref)
+    for tpb in (None, 997):
+        got = zgrid(hf, cams, triangles_per_block=tpb)
+        assert torch.equal(got, ref)
+    assert (ref != torch.iinfo(torch.int64).max).sum() > 1000

@@ -149,9 +149,16 @@ def _vertex_records(x, y, ww, h: int, w: int):
 #: boxes up to 16 x 16 pixels are tested as dense blocks, grouped by these widths and heights
 _LEVELS = (1, 2, 3, 4, 6, 8, 12, 16)
 _LARGE = len(_LEVELS) ** 2  # class of the boxes enumerated pixel by pixel
-_DROPPED = _LARGE + 1  # class of the triangles that cover no pixel centre
+_CROSS = _LARGE + 1  # (grid path) class of the triangles crossing the near plane: boxed after set-up
+_DROPPED = _LARGE + 2  # class of the triangles that cover no pixel centre
 #: level of a box extent 0..17 (17: beyond the largest level)
 _LEVEL_OF = [0] + [sum(e > lv for lv in _LEVELS) for e in range(1, 18)]
+#: candidates per triangle of each dense class
+_CLASS_AREA = [_LEVELS[c // len(_LEVELS)] * _LEVELS[c % len(_LEVELS)] for c in range(_LARGE)]
+#: a dense class with fewer candidates than this in a block is drawn with another class (see
+#: :func:`_merge_rare`): a dense call costs ~130 us of per-op overhead eager, ~60 us compiled, about
+#: the cost of testing 4k candidates
+MIN_DENSE_CANDIDATES = 1 << 12
 
 # rows of the per-triangle record: edge functions e0, e1, e2 and their sum S, each
 # a * x + (b * y + c) in NDC (sign-normalised: covered <=> every e_k > thr_k and S > 0), then
@@ -188,9 +195,10 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     """Per-triangle set-up from the corners' vertex records ``r0, r1, r2 (7, T)``.
 
     Returns the float record ``(17, T)`` (sign-normalised edge functions, their sum, tie
-    thresholds, |det|), the integer record ``(6, T)``, the size class ``(T,)``,
-    ``crossing (T,)`` (crosses the near plane: its box is still to be computed) and
-    ``ok (T,)`` (a proper triangle with a corner in front).
+    thresholds -- +inf on the sum for a triangle that is not ok, i.e. degenerate or wholly
+    behind the near plane, so it covers nothing --, |det|) and the integer record ``(6, T)``
+    (the box of a triangle crossing the near plane is still to be computed). Compiled, it
+    outputs no bool tensor: Inductor's CPU stores of bools are ~10x slower than eager's.
 
     A centre exactly on an edge goes to the side whose edge normal (a, b) is "left/top":
     ``e_k > thr_k`` with ``thr_k = 0``, or ``-tiny`` (i.e. ``e_k >= 0``) on those edges. A
@@ -213,21 +221,19 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     tiny = -torch.finfo(dt).tiny
     for a, b in zip(ea, eb):  # the tie rule: e_k >= 0 on left/top edges
         rows.append(((a > 0) | ((a == 0) & (b > 0))).to(dt) * tiny)
-    rows.append(torch.zeros_like(rows[0]))
+    front_any = (r0[_VW] >= NEAR) | (r1[_VW] >= NEAR) | (r2[_VW] >= NEAR)
+    ok = (det != 0) & torch.isfinite(det) & front_any
+    rows.append(1 / ok.to(dt) - 1)  # S > 0, or S > inf (never) for a triangle that is not ok
     rows.append(det.abs().to(dt))
     # one stack, not row-by-row writes (which torch.compile turns into a select over every row)
     rec = torch.stack(rows)
-    fr = [r[_VW] >= NEAR for r in (r0, r1, r2)]
-    front_any = fr[0] | fr[1] | fr[2]
-    crossing = front_any & ~(fr[0] & fr[1] & fr[2])
     c0 = torch.minimum(torch.minimum(r0[_CLO], r1[_CLO]), r2[_CLO]).long().clamp(0, w - 1)
     c1 = torch.maximum(torch.maximum(r0[_CHI], r1[_CHI]), r2[_CHI]).long().clamp(max=w - 1)
     rr0 = torch.minimum(torch.minimum(r0[_RLO], r1[_RLO]), r2[_RLO]).long().clamp(0, h - 1)
     rr1 = torch.maximum(torch.maximum(r0[_RHI], r1[_RHI]), r2[_RHI]).long().clamp(max=h - 1)
     nr, nc = rr1 - rr0 + 1, c1 - c0 + 1
-    ok = (det != 0) & torch.isfinite(det) & front_any
     irec = torch.stack([tid, view * (h * w) + rr0 * w + c0, rr0, c0, nr, nc])
-    return rec, irec, _classify(nr, nc, ok), crossing, ok
+    return rec, irec
 
 
 def _classify(nr, nc, ok):
@@ -278,7 +284,11 @@ def _rasterize_records(r0, r1, r2, view, tid, h: int, w: int, zbuf: torch.Tensor
     enumerate exactly the pixels of their box. Both evaluate the same expression for a pixel,
     so the result does not depend on the path.
     """
-    rec, irec, cls, crossing, ok = _setup(r0, r1, r2, view, tid, h, w)
+    rec, irec = _setup(r0, r1, r2, view, tid, h, w)
+    fr = [r[_VW] >= NEAR for r in (r0, r1, r2)]
+    crossing = (fr[0] | fr[1] | fr[2]) & ~(fr[0] & fr[1] & fr[2])
+    ok = rec[_THR.stop - 1] == 0  # (+inf where not ok)
+    cls = _classify(irec[_NR], irec[_NC], ok)
     cross = crossing.nonzero()[:, 0]
     if cross.numel():  # rare: the box of the part in front of the near plane
         tri = torch.stack([r[_VX:_VW + 1, cross].t() for r in (r0, r1, r2)], 1)  # (C, 3, 3)
@@ -290,22 +300,83 @@ def _rasterize_records(r0, r1, r2, view, tid, h: int, w: int, zbuf: torch.Tensor
     kept = sum(counts[:_DROPPED])
     if kept == 0:
         return
-    order = torch.argsort(cls, stable=True)[:kept]  # classes contiguous, dropped ones cut
+    # classes contiguous, dropped ones cut
+    order, counts = _merge_rare(torch.argsort(cls, stable=True)[:kept], counts)
     rec, irec = rec.index_select(1, order), irec.index_select(1, order)  # (3x faster than rec[:, order])
-    start = 0
-    for c, cnt in enumerate(counts[:_DROPPED]):
-        if cnt == 0:
-            continue
-        if c == _LARGE:
-            _rasterize_large(rec[:, start:start + cnt], irec[:, start:start + cnt], h, w, zbuf, candidate_chunk)
+    _draw_classes(rec, irec, counts, 0, h, w, zbuf, candidate_chunk)
+
+
+def _merge_rare(order: torch.Tensor, counts: list):
+    """Fold the dense classes with fewer than :data:`MIN_DENSE_CANDIDATES` candidates into
+    others: their per-call overhead would outweigh their tests.
+
+    ``order`` lists triangles sorted by class (class sizes ``counts``). A class's blocks can test
+    any box they contain (a block past a triangle's box tests nothing there). A rare class goes
+    to the smallest populated class whose blocks contain its boxes, if that at most quadruples
+    its candidates; the rare classes left share the block containing all their boxes, under the
+    same bound, or else go to ``_LARGE`` (enumerated pixel by pixel). Returns the new order and
+    counts (classes in the same order, each followed by those folded into it).
+    """
+    top = len(_LEVELS)
+    dense = [c for c in range(_LARGE) if counts[c]]
+    rare = [c for c in dense if counts[c] * _CLASS_AREA[c] < MIN_DENSE_CANDIDATES]
+    if not rare:
+        return order, counts
+    hosts = [c for c in dense if c not in rare]
+
+    def holds(t, c):
+        return t // top >= c // top and t % top >= c % top and _CLASS_AREA[t] <= 4 * _CLASS_AREA[c]
+
+    target = {c: c for c in hosts}
+    left = []
+    for c in rare:
+        fits = [t for t in hosts if holds(t, c)]
+        if fits:
+            target[c] = min(fits, key=lambda t: _CLASS_AREA[t])
         else:
-            bw, bh = _LEVELS[c // len(_LEVELS)], _LEVELS[c % len(_LEVELS)]
-            per = max(1, candidate_chunk // (bw * bh))
-            for k0 in range(start, start + cnt, per):
-                k1 = min(k0 + per, start + cnt)
-                pix, key = _dense_keys(rec[:, k0:k1], irec[:, k0:k1], bh, bw, h, w, zbuf.numel())
-                zbuf.scatter_reduce_(0, pix, key, reduce="amin")
+            left.append(c)
+    if left:
+        shared = max(c // top for c in left) * top + max(c % top for c in left)
+        for c in left:
+            target[c] = shared if holds(shared, c) else _LARGE
+    target[_LARGE] = _LARGE
+    starts = [0]
+    for cnt in counts:
+        starts.append(starts[-1] + cnt)
+    pieces, new = [], [0] * len(counts)
+    for t in range(_LARGE + 1):
+        for c in sorted(c for c, to in target.items() if to == t):
+            if counts[c]:
+                pieces.append(order[starts[c]:starts[c + 1]])
+                new[t] += counts[c]
+    if counts[_CROSS]:
+        pieces.append(order[starts[_CROSS]:starts[_CROSS + 1]])
+        new[_CROSS] = counts[_CROSS]
+    return torch.cat(pieces), new
+
+
+def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: torch.Tensor,
+                  candidate_chunk: int = CANDIDATE_CHUNK) -> None:
+    """Test and scatter set-up triangles sorted by class: ``rec, irec`` hold positions
+    ``first .. first + K`` of the sorted order whose class sizes are ``counts`` (dense classes,
+    then ``_LARGE``); the classes, or parts of them, in that range are drawn."""
+    k_all = rec.shape[1]
+    start = 0
+    for c, cnt in enumerate(counts[:_LARGE + 1]):
+        a, b = max(start, first), min(start + cnt, first + k_all)
         start += cnt
+        if a >= b:
+            continue
+        a, b = a - first, b - first
+        if c == _LARGE:
+            _rasterize_large(rec[:, a:b], irec[:, a:b], h, w, zbuf, candidate_chunk)
+            continue
+        bw, bh = _LEVELS[c // len(_LEVELS)], _LEVELS[c % len(_LEVELS)]
+        per = max(1, candidate_chunk // (bw * bh))
+        for k0 in range(a, b, per):
+            k1 = min(k0 + per, b)
+            pix, key = _dense_keys(rec[:, k0:k1], irec[:, k0:k1], bh, bw, h, w, zbuf.numel())
+            zbuf.scatter_reduce_(0, pix, key, reduce="amin")
 
 
 def _edge_values(a, b, c, px, py):
@@ -404,11 +475,13 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
 
     The grid is streamed in blocks of quad rows, so memory is bounded by the
     block and the image, whatever the grid size. Each lattice vertex is
-    projected once per view, with the span of pixel centres it reaches; a
-    triangle that cannot cover a pixel centre (most of them on a fine grid) is
-    culled from its corners' records before any per-triangle set-up (see
-    :func:`_grid_keep`), and the survivors are set up in blocks of
-    ``triangles_per_block`` (default: see :data:`TRIANGLES_PER_BLOCK`).
+    projected once per view, with the span of pixel centres it reaches; from
+    its corners' records every triangle of the block gets its size class (or is
+    culled: no pixel centre in its box, or clearly outside its box's only
+    centre, see :func:`_grid_classes`) before any per-triangle set-up. The
+    survivors are sorted by class, gathered in that order and set up in pieces
+    of ``triangles_per_block`` (default: see :data:`TRIANGLES_PER_BLOCK`), so the
+    set-up records are never re-ordered.
     """
     b, h, w = len(cameras), cameras.height, cameras.width
     triangles_per_block = triangles_per_block or _triangles_per_block(hf.y.device)
@@ -418,66 +491,107 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     n = hf.n
     max_rows = max(1, QUADS_PER_BLOCK // max(1, n * b))
     rows = max(1, min(max_rows, triangles_per_block // max(1, 2 * n * b)))
-    pending = []  # (corner records, view, id) of survivors not yet set up
     # the screen-space pre-test pays where triangles are about a pixel or smaller
     pretest = 2 * n * n >= h * w // 2
-
-    def flush():
-        if pending:
-            recs = [torch.cat([p[0][k] for p in pending], 1) for k in range(3)]
-            view, tid = torch.cat([p[1] for p in pending]), torch.cat([p[2] for p in pending])
-            for k in range(0, view.shape[0], triangles_per_block):
-                sl = slice(k, k + triangles_per_block)
-                _rasterize_records(*(r[:, sl] for r in recs), view[sl], tid[sl], h, w, zbuf)
-            pending.clear()
-
     r1 = 0
     while r1 < n:
         r0, r1 = r1, min(n, r1 + rows)
         clip = lattice_clip(hf, mats, r0, r1)  # (B, R+1, n+1, 3), planar in memory
         vrec = _vertex_records(clip[..., 0], clip[..., 1], clip[..., 2], h, w)  # (9, B, R+1, n+1)
-        # 1-D nonzero of the bytes is ~2x faster than the 4-D nonzero of the bools
-        tq = [k.view(torch.uint8).view(-1).nonzero()[:, 0] for k in _grid_keep(vrec, w, h, pretest)]
-        q = torch.cat(tq)  # quad in the block: (view * R + i) * n + j
-        if q.shape[0] == 0:
-            rows = max_rows
-            continue
-        half = torch.cat([torch.zeros_like(tq[0]), torch.ones_like(tq[1])])
-        vi = q // n
-        j = q - vi * n
-        view = vi // (r1 - r0)
-        i = vi - view * (r1 - r0)
-        base = (vi + view) * (n + 1) + j  # v00 of the quad in the block's lattice: (view (R+1) + i) (n+1) + j
-        # the corners (see grid.py): (v00, v01, v10) for half 0, (v01, v11, v10) for half 1
-        flat = vrec.view(_VREC, -1)[:_SETUP_ROWS]
-        corners = (base + half, base + 1 + half * (n + 1), base + (n + 1))
-        pending.append(([flat.index_select(1, c) for c in corners], view, 2 * ((i + r0) * n + j) + half))
-        if sum(p[1].shape[0] for p in pending) >= triangles_per_block:
-            flush()
+        if pretest:  # fine grids: most quads hold no centre; classify the others, compacted
+            q = _quad_keep(vrec, w, h).view(-1).nonzero()[:, 0]  # (view R + i) n + j
+            vi = q // n
+            base = vi * (n + 1) + (vi // (r1 - r0)) * (n + 1) + (q - vi * n)  # v00 in the block's lattice
+            corners = torch.cat([base, base + 1, base + (n + 1), base + (n + 2)])
+            quads = vrec.view(_VREC, -1).index_select(1, corners)  # (9, 4 Q): v00, v01, v10, v11
+            cls = torch.stack(_grid_classes(*quads.view(_VREC, 4, -1).unbind(1), w, h, True)).view(-1)
+        else:
+            v = vrec
+            quads, q = None, None
+            cls = torch.stack(_grid_classes(v[:, :, :-1, :-1], v[:, :, :-1, 1:], v[:, :, 1:, :-1], v[:, :, 1:, 1:],
+                                            w, h, False), 1).view(-1)  # (B, 2, R, n)
+        counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
+        kept = sum(counts[:_DROPPED])
+        if kept:
+            _draw_block(vrec, quads, q, cls, counts, kept, r0, r1 - r0, n, h, w, zbuf, triangles_per_block)
         # next block: about triangles_per_block survivors at this block's keep rate (fine grids keep few)
-        rate = q.shape[0] / (2.0 * b * (r1 - r0) * n)
+        rate = kept / (2.0 * b * (r1 - r0) * n)
         rows = max(1, min(max_rows, int(triangles_per_block / max(rate, 1e-3) // (2 * n * b))))
-    flush()
     return zbuf
 
 
-#: relative margin of the screen-space pre-test of :func:`_grid_keep` (the exact test decides
+def _draw_block(vrec, quads, q, cls, counts: list, kept: int, r0: int, nrows: int, n: int, h: int, w: int,
+                zbuf: torch.Tensor, triangles_per_block: int) -> None:
+    """Set up and draw the ``kept`` classified triangles of a lattice block, in class order.
+
+    ``cls`` is flat over ``(B, 2, R, n)`` (``quads`` None), or over ``(2, Q)`` for the quads
+    ``q`` kept by :func:`_quad_keep` whose corner records are ``quads (9, 4 Q)``.
+    """
+    # classes contiguous (stable: views in order), dropped cut
+    order, counts = _merge_rare(torch.argsort(cls, stable=True)[:kept], counts)
+    if quads is None:
+        per_view = 2 * nrows * n
+        view = order // per_view
+        rem = order - view * per_view
+        half = rem // (nrows * n)
+        qq = rem - half * (nrows * n)
+        i = qq // n
+        j = qq - i * n
+        base = (view * (nrows + 1) + i) * (n + 1) + j  # v00 of the quad in the block's lattice
+        # the corners (see grid.py): (v00, v01, v10) for half 0, (v01, v11, v10) for half 1
+        corners = (base + half, base + 1 + half * (n + 1), base + (n + 1))
+        src = vrec.view(_VREC, -1)
+    else:
+        nq = q.shape[0]
+        half = order // nq
+        k = order - half * nq
+        qq = q.index_select(0, k)  # (view R + i) n + j
+        vi = qq // n
+        j = qq - vi * n
+        view = vi // nrows
+        i = vi - view * nrows
+        # columns of corners v00, v01, v10, v11 of quad k are k, Q + k, 2 Q + k, 3 Q + k
+        corners = (k + half * nq, k + (1 + 2 * half) * nq, k + 2 * nq)
+        src = quads
+    recs = [src[:_SETUP_ROWS].index_select(1, c) for c in corners]
+    tid = 2 * ((i + r0) * n + j) + half
+    ncross = counts[_CROSS]
+    boxed = kept - ncross  # dense and large classes, then the near-plane crossings
+    for p0 in range(0, boxed, triangles_per_block):
+        sl = slice(p0, min(p0 + triangles_per_block, boxed))
+        rec, irec = _setup(*(r[:, sl] for r in recs), view[sl], tid[sl], h, w)
+        _draw_classes(rec, irec, counts, p0, h, w, zbuf)
+    if ncross:  # rare: their boxes come from the part in front of the near plane
+        sl = slice(boxed, kept)
+        _rasterize_records(*(r[:, sl] for r in recs), view[sl], tid[sl], h, w, zbuf)
+
+
+#: relative margin of the screen-space pre-test of :func:`_grid_classes` (the exact test decides
 #: everything within it)
 _PRETEST_MARGIN = 1e-3
 
 
-@maybe_compiled
-def _grid_keep(vrec: torch.Tensor, w: int, h: int, pretest: bool = True) -> tuple:
-    """Two ``(B, R, n)`` bools: triangle half 0 / half 1 of the quad may cover a pixel centre.
+def _class_table(device) -> torch.Tensor:
+    """``(3 * 18 * 18,)`` uint8: the class of a triangle by (state, box columns, box rows), columns
+    and rows clamped to [0, 17]; state 0: all corners in front, 1: dropped, 2: crossing the
+    near plane (see :func:`_grid_classes`)."""
+    t = _CLASS_TABLES.get(device)
+    if t is None:
+        nc = torch.arange(18).repeat_interleave(18)
+        nr = torch.arange(18).repeat(18)
+        boxed = _classify(nr, nc, torch.ones_like(nr, dtype=torch.bool))
+        t = torch.cat([boxed, torch.full_like(boxed, _DROPPED), torch.full_like(boxed, _CROSS)])
+        t = _CLASS_TABLES[device] = t.to(device=device, dtype=torch.uint8)
+    return t
 
-    A quad is kept when the box of its four corners' spans holds a centre, or it
-    crosses the near plane (left to the exact test). On fine grids most kept quads
-    hold exactly one centre in their box: each of their two triangles is then
-    tested against that centre in screen space, from the corners' pixel
-    coordinates, and dropped only when it is outside by more than a margin far
-    above float32 rounding -- a conservative cull; the exact homogeneous test
-    decides every triangle kept. ``pretest=False`` skips that step (coarse grids).
-    """
+
+_CLASS_TABLES: dict = {}
+
+
+@maybe_compiled
+def _quad_keep(vrec: torch.Tensor, w: int, h: int) -> torch.Tensor:
+    """``(B, R, n)`` uint8, 1 where the quad's box of pixel centres (from its corners' spans) is not empty,
+    or the quad crosses the near plane."""
     def corners(row):
         v = vrec[row]
         return v[:, :-1, :-1], v[:, :-1, 1:], v[:, 1:, :-1], v[:, 1:, 1:]
@@ -493,34 +607,56 @@ def _grid_keep(vrec: torch.Tensor, w: int, h: int, pretest: bool = True) -> tupl
     f = [x >= NEAR for x in corners(_VW)]
     front_all = f[0] & f[1] & f[2] & f[3]
     front_any = f[0] | f[1] | f[2] | f[3]
-    c0, c1 = lo(_CLO).clamp(min=0), hi(_CHI).clamp(max=w - 1)
-    r0, r1 = lo(_RLO).clamp(min=0), hi(_RHI).clamp(max=h - 1)
-    box = (c1 >= c0) & (r1 >= r0)
+    box = (hi(_CHI).clamp(max=w - 1) >= lo(_CLO).clamp(min=0)) & (hi(_RHI).clamp(max=h - 1) >= lo(_RLO).clamp(min=0))
     keep = (front_all & box) | (front_any & ~front_all)
-    if not pretest:
-        return keep, keep
-    # the single centre (c0, r0) of one-centre boxes against each triangle, in pixel units
-    single = front_all & (c1 == c0) & (r1 == r0)
-    dx = [x - c0 for x in corners(_FX)]
-    dy = [y - r0 for y in corners(_FY)]
-    size = [a.abs() + b.abs() for a, b in zip(dx, dy)]
+    if torch.compiler.is_compiling():  # Inductor's CPU stores of bools are ~10x slower than of floats
+        return keep.to(vrec.dtype).to(torch.uint8)
+    return keep.view(torch.uint8)
 
-    def edge(a, b):  # > 0 on one side of the edge a -> b; exactly negated for b -> a
-        return dx[a] * dy[b] - dy[a] * dx[b], _PRETEST_MARGIN * size[a] * size[b]
 
-    def outside(edges):  # the centre is clearly on both sides of some edges: not in the triangle
-        pos = neg = None
-        for e, m in edges:
-            p, q = e > m, e < -m
-            pos, neg = (p, q) if pos is None else (pos | p, neg | q)
-        return pos & neg
+@maybe_compiled
+def _grid_classes(v00, v01, v10, v11, w: int, h: int, pretest: bool = True) -> tuple:
+    """Size classes (uint8, the shape of the records' trailing dimensions) of triangle half 0
+    and half 1 of quads with corner vertex records ``v00 .. v11 (9, ...)``: :func:`_classify`
+    of its box of pixel centres where its corners are all in front of the near plane,
+    ``_CROSS`` where it crosses the plane, ``_DROPPED`` where it is behind or its box holds no
+    centre -- the class :func:`_setup` gives.
 
-    e01, e12, e20 = edge(0, 1), edge(1, 2), edge(2, 0)  # triangle (v00, v01, v10)
-    e13, e32 = edge(1, 3), edge(3, 2)  # triangle (v01, v11, v10), sharing v10 -> v01 = -(v01 -> v10)
-    e21 = (-e12[0], e12[1])
-    drop0 = single & outside((e01, e12, e20))
-    drop1 = single & outside((e13, e32, e21))
-    return keep & ~drop0, keep & ~drop1
+    With ``pretest``, a triangle whose box holds exactly one centre (most of them on fine
+    grids) is also tested against that centre in screen space, from the corners' pixel
+    coordinates, and dropped when outside by more than a margin far above float32 rounding --
+    a conservative cull; the exact homogeneous test decides every triangle kept.
+    """
+    vs = (v00, v01, v10, v11)
+    lut = _class_table(v00.device)
+    out = []
+    for k in ((0, 1, 2), (1, 3, 2)):  # the corners of half 0 and half 1
+        a, b, c = (vs[m] for m in k)
+        fa, fb, fc = a[_VW] >= NEAR, b[_VW] >= NEAR, c[_VW] >= NEAR
+        f_all = fa & fb & fc
+        cross = (fa | fb | fc) & ~f_all
+        c0 = torch.minimum(torch.minimum(a[_CLO], b[_CLO]), c[_CLO]).clamp(0, w - 1)
+        c1 = torch.maximum(torch.maximum(a[_CHI], b[_CHI]), c[_CHI]).clamp(max=w - 1)
+        r0 = torch.minimum(torch.minimum(a[_RLO], b[_RLO]), c[_RLO]).clamp(0, h - 1)
+        r1 = torch.maximum(torch.maximum(a[_RHI], b[_RHI]), c[_RHI]).clamp(max=h - 1)
+        nc, nr = (c1 - c0 + 1).clamp(0, 17), (r1 - r0 + 1).clamp(0, 17)  # 17: past the largest level
+        drop = ~f_all
+        if pretest:  # the box's only centre (c0, r0) against the triangle, in pixel units
+            dx = [x[_FX] - c0 for x in (a, b, c)]
+            dy = [x[_FY] - r0 for x in (a, b, c)]
+            size = [p.abs() + q.abs() for p, q in zip(dx, dy)]
+            pos = neg = None
+            for u, v in ((0, 1), (1, 2), (2, 0)):  # the centre clearly on both sides of some edges: outside
+                e = dx[u] * dy[v] - dy[u] * dx[v]
+                m = _PRETEST_MARGIN * size[u] * size[v]
+                p, q = e > m, e < -m
+                pos, neg = (p, q) if pos is None else (pos | p, neg | q)
+            drop = drop | ((nc == 1) & (nr == 1) & pos & neg)
+        # one look-up for the class: (state: 0 boxed, 1 dropped, 2 crossing) x box columns x box rows
+        state = drop.to(nc.dtype) + cross.to(nc.dtype)  # crossing => not all in front => dropped too
+        idx = ((state * 18 + nc) * 18 + nr).long()
+        out.append(lut.index_select(0, idx.reshape(-1)).view(idx.shape))
+    return out[0], out[1]
 
 
 def resolve(zbuf: torch.Tensor, b: int, h: int, w: int):
