@@ -385,21 +385,29 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = No
         vals = {k: take_rows(v, kept) for k, v in vals.items()}
     dev, dt = depth.device, depth.dtype
     hw = h * w
-    pix = index - view * hw  # pixel within its view
     dest = dest or {}
     images = {}
+    flat_at = {}  # channels -> positions of every channel of every drawn pixel in a (B, C, H, W) image
     for name, v in vals.items():
         img = dest.get(name)
         if img is None:
             img = _new_image(name, b, h, w, dt, dev)
         nc = max(_FIELDS[name], 1)
-        planes = img.view(b, nc, hw)
-        for k in range(nc):
-            planes[:, k] = scene.background[k] if name == "rgb" else 0
-        flat = planes.view(-1)
-        at = view * (nc * hw) + pix
-        for k in range(nc):  # channel by channel: contiguous runs, no (N, C) interleaving
-            flat.index_copy_(0, at + k * hw if k else at, v[:, k])
+        if name == "rgb":
+            planes = img.view(b, nc, hw)
+            for k in range(nc):
+                planes[:, k] = scene.background[k]
+        else:
+            img.zero_()
+        at = flat_at.get(nc)
+        if at is None:  # pixel p of view v, channel k: (v C + k) HW + p = index + (C - 1) HW v + k HW
+            at = index if nc == 1 else index + view * ((nc - 1) * hw)
+            if nc > 1:
+                at = (at[None] + torch.arange(0, nc * hw, hw, device=dev)[:, None]).view(-1)
+            flat_at[nc] = at
+        # one copy per image, channel-major: the planar (N, C) results are (C, N) in memory
+        src = v.t() if v.dim() == 2 else v
+        img.view(-1).index_copy_(0, at, src.reshape(-1))
         images[name] = img
     mask = dest.get("mask")
     mask = torch.zeros(b, h, w, dtype=torch.bool, device=dev) if mask is None else mask.fill_(False)
