@@ -14,6 +14,7 @@ from typing import Callable
 
 import torch
 
+from ._compile import maybe_compiled
 from .shading import normalize3, stack_last
 
 HeightFetch = Callable[[torch.Tensor], torch.Tensor]
@@ -71,16 +72,20 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     if per_pixel:  # (..., 1) layer count of each pixel, as a float (exact small integers)
         n_px = torch.round(n + (int(min_layers) - n) * v_t[..., 2:3].detach().abs().clamp(max=1))
     tol = _HIT_ULPS * torch.finfo(uv.dtype).eps * (scale.detach() if isinstance(scale, torch.Tensor) else scale)
-    found = torch.zeros(uv.shape[:-1] + (1,), dtype=torch.bool, device=uv.device)
-    h_hit = torch.zeros(uv.shape[:-1] + (1,), dtype=uv.dtype, device=uv.device)  # ray height H_k at the hit
+    found = torch.zeros(uv.shape[:-1] + (1,), dtype=uv.dtype, device=uv.device)  # 1 once hit (a float flag)
+    h_hit = torch.zeros_like(found)             # ray height H_k at the hit
     gap_prev = torch.zeros_like(h_hit)          # H_{k-1} - s h(uv_{k-1})
     gap_at_prev = torch.zeros_like(h_hit)       # recorded at the hit: the gap above
     gap_at_hit = torch.zeros_like(h_hit)        # recorded at the hit: the gap below (<= 0)
     first = torch.zeros_like(found)             # the hit is at k = 0
+    at_offset = getattr(height, "at_offset", None)
     for k in range(n + 1):
-        hk = scale * (1.0 - k / n_px).clamp(min=0) if per_pixel else scale * (1.0 - k / n)
-        surf = height(uv + hk * d)
-        force = (k >= n_px) if per_pixel else None
+        if per_pixel:
+            hk = scale * (1.0 - k / n_px).clamp(min=0)
+        else:  # a 0-d tensor: torch.compile would specialise on a Python float, once per layer
+            hk = torch.full((), 1.0 - k / n, dtype=uv.dtype, device=uv.device) * scale
+        surf = at_offset(uv, hk, d) if at_offset is not None else height(uv + hk * d)
+        force = (k >= n_px).to(uv.dtype) if per_pixel else None
         gap, new, found, h_hit, gap_at_prev, gap_at_hit = _record_hit(
             hk, surf, scale, tol, k == n, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit)
         if k == 0:
@@ -88,6 +93,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         gap_prev = gap
         if k % 8 == 7 and bool(found.all()):
             break
+    first = first > 0
     if refine == "none":
         return uv + h_hit * d
     step = scale / n_px if per_pixel else scale / n
@@ -113,25 +119,25 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     return uv + hstar * d
 
 
-def _record_hit(hk, surf, scale, tol, last: bool, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit):
+@maybe_compiled
+def _record_hit(hk, surf, scale, tol: float, last: bool, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit):
     """One sample of the march: the gap ``H_k - s h``, the hit test (forced at the base, or where
-    ``force``), and the records of the first hit. Each record is written once: adding
-    ``new * value`` (new 0 or 1, values finite) is exact and ~10x cheaper than torch.where on CPUs.
-    (Not compiled: a compiled call per layer costs more than it fuses, and a Python-float ``hk``
-    makes torch.compile specialise on each layer's value.)"""
+    ``force`` is 1), and the records of the first hit. Flags are 0 / 1 floats: each record is
+    written once by adding ``new * value`` (exact, values finite; ~10x cheaper than torch.where
+    on CPUs), and compiled, no bool tensor is stored (Inductor's CPU bool stores are ~10x slower
+    than eager's)."""
     gap = hk - scale * surf
     if last:
         hit = torch.ones_like(found)
     else:
-        hit = gap <= tol
+        hit = (gap <= tol).to(found.dtype)
         if force is not None:
-            hit = hit | force
-    new = hit & ~found
-    newf = new.to(h_hit.dtype)
-    h_hit = h_hit + newf * hk
-    gap_at_prev = torch.addcmul(gap_at_prev, newf, gap_prev)
-    gap_at_hit = torch.addcmul(gap_at_hit, newf, gap)
-    return gap, new, found | hit, h_hit, gap_at_prev, gap_at_hit
+            hit = torch.maximum(hit, force)
+    new = hit * (1 - found)
+    h_hit = h_hit + new * hk
+    gap_at_prev = torch.addcmul(gap_at_prev, new, gap_prev)
+    gap_at_hit = torch.addcmul(gap_at_hit, new, gap)
+    return gap, new, torch.maximum(found, hit), h_hit, gap_at_prev, gap_at_hit
 
 
 def _wants_grad(uv, v_t, scale, height) -> bool:

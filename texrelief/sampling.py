@@ -40,16 +40,27 @@ def prepare(tex: torch.Tensor) -> PaddedMap:
 @maybe_compiled
 def uv_to_grid(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """grid_sample coordinates (align_corners=False) of ``uv`` in a wrap-padded h x w map."""
+    # texel coordinate in the padded map: column x = u*w - 0.5 + 1, row y = (1 - v)*h - 0.5 + 1;
+    # grid_sample (align_corners=False) reads coordinate g at texel ((g + 1) * size - 1) / 2
+    if torch.compiler.is_compiling():  # the same values, as one broadcast expression (~3x faster compiled)
+        f = uv - torch.floor(uv)
+        sign = torch.tensor([1.0, -1.0], dtype=uv.dtype, device=uv.device)
+        size = torch.tensor([float(w), float(h)], dtype=uv.dtype, device=uv.device)
+        return ((sign * f + (1 - sign) / 2) * size + 1) * (2 / (size + 2)) - 1
     u = uv[..., 0]
     v = uv[..., 1]
     u = u - torch.floor(u)
     v = v - torch.floor(v)
-    # texel coordinate in the padded map: column x = u*w - 0.5 + 1, row y = (1 - v)*h - 0.5 + 1;
-    # grid_sample (align_corners=False) reads coordinate g at texel ((g + 1) * size - 1) / 2
     grid = torch.empty(u.shape + (2,), dtype=u.dtype, device=u.device)  # interleaved, as grid_sample reads it
     grid[..., 0] = (u * w + 1) * (2.0 / (w + 2)) - 1  # (column writes: ~4x faster than torch.stack(..., -1))
     grid[..., 1] = ((1 - v) * h + 1) * (2.0 / (h + 2)) - 1
     return grid
+
+
+@maybe_compiled
+def _offset_grid(uv: torch.Tensor, t: torch.Tensor, d: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """:func:`uv_to_grid` of ``uv + t * d``."""
+    return uv_to_grid.eager(uv + t * d, h, w)
 
 
 def sample(pm: PaddedMap, uv: torch.Tensor) -> torch.Tensor:
@@ -102,13 +113,20 @@ class PointSampler:
         return self.pm.data.requires_grad
 
     def __call__(self, uv: torch.Tensor) -> torch.Tensor:
+        return self._fetch(uv, uv_to_grid(uv, self.pm.h, self.pm.w) if uv.shape[0] else None)
+
+    def at_offset(self, uv: torch.Tensor, t: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """``self(uv + t * d)``, the offset fused into the coordinate computation (the
+        parallax march's fetch)."""
+        return self._fetch(uv, _offset_grid(uv, t, d, self.pm.h, self.pm.w) if uv.shape[0] else None)
+
+    def _fetch(self, uv: torch.Tensor, grid: torch.Tensor | None) -> torch.Tensor:
         pm = self.pm
         data = pm.data if pm.data.dtype == uv.dtype else pm.data.to(uv.dtype)
         n = uv.shape[0]
         c = data.shape[1]
         if n == 0:
             return uv.new_zeros(0, c)
-        grid = uv_to_grid(uv, pm.h, pm.w)
         if data.shape[0] == 1:
             p = self.pieces if n >= 4096 * self.pieces else 1
             per = -(-n // p)
