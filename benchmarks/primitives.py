@@ -1,12 +1,13 @@
 """The torch CPU primitives the renderer's hot path was designed around, timed (a profiling aid).
 
-    python benchmarks/primitives.py [--threads 1] [--n 447327]
+    python benchmarks/primitives.py [--threads 1] [--n 447327] [--compile]
 
 Prints the median time of each op on ``n`` float32 elements (default: the drawn pixels of 16
 default views) so the choices in raster.py / gbuffer.py / render.py can be re-checked on a new
 machine or torch release: ``torch.where`` against an add and ``lerp``, advanced indexing against
 ``index_select``, gathers of a planar ``(N, C)`` view, ``nonzero`` of bools and bytes,
-``torch.stack(..., -1)`` against column writes.
+``torch.stack(..., -1)`` against column writes. ``--compile`` adds the same small expression
+compiled with a bool, a byte and a float result (Inductor's CPU bool stores are the slow one).
 """
 import argparse
 import statistics
@@ -29,6 +30,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--n", type=int, default=447327)
+    ap.add_argument("--compile", action="store_true", help="also time compiled bool / byte / float results")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     n = args.n
@@ -66,6 +68,14 @@ def main():
         ("torch.stack([a, b], -1)", lambda: torch.stack([a, b], -1)),
         ("column writes into (N, 2)", columns),
     ]
+    if args.compile:
+        exprs = [("(a + 1) > 0  -> bool", lambda x: (x + 1) > 0),
+                 ("(a + 1) > 0  -> bool .to(uint8)", lambda x: ((x + 1) > 0).to(torch.uint8)),
+                 ("(a + 1) > 0  -> .to(float) .to(uint8)", lambda x: ((x + 1) > 0).to(x.dtype).to(torch.uint8)),
+                 ("(a + 1) > 0  -> .to(float)", lambda x: ((x + 1) > 0).to(x.dtype))]
+        for name, f in exprs:
+            cf = torch.compile(f, dynamic=True)
+            cases += [(f"eager    {name}", lambda f=f: f(a)), (f"compiled {name}", lambda cf=cf: cf(a))]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), n = {n}")
     for name, fn in cases:
         print(f"  {name:44s} {ms(fn):8.3f} ms")

@@ -465,8 +465,14 @@ def _triangles_per_block(device) -> int:
         return 1 << 20
     threads = torch.get_num_threads()
     return TRIANGLES_PER_BLOCK if threads <= 1 else TRIANGLES_PER_BLOCK * 2 * threads
-#: quad-views of the lattice projected at once
+#: quad-views of the lattice projected at once on a CPU, per thread; on CUDA ``1 << 21``
 QUADS_PER_BLOCK = 1 << 16
+
+
+def _quads_per_block(device) -> int:
+    if torch.device(device).type != "cpu":
+        return 1 << 21
+    return QUADS_PER_BLOCK * max(1, torch.get_num_threads())
 
 
 def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = None,
@@ -489,7 +495,7 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     if zbuf is None:
         zbuf = new_zbuffer(b, h, w, hf.y.device)
     n = hf.n
-    max_rows = max(1, QUADS_PER_BLOCK // max(1, n * b))
+    max_rows = max(1, _quads_per_block(hf.y.device) // max(1, n * b))
     rows = max(1, min(max_rows, triangles_per_block // max(1, 2 * n * b)))
     # the screen-space pre-test pays where triangles are about a pixel or smaller
     pretest = 2 * n * n >= h * w // 2
