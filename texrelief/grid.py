@@ -115,15 +115,23 @@ def lattice_clip(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int) -> torch
         hf: the grid, ``hf.y`` with M = 1 or B.
         mats: ``(B, 4, 4)`` world-to-clip matrices.
     """
+    return lattice_clip_planar(*lattice_block(hf, mats, r0, r1)).permute(0, 2, 3, 1)
+
+
+def lattice_block(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int):
+    """The inputs of :func:`lattice_clip_planar` for lattice rows ``r0..r1``: world x of the
+    columns ``(n+1,)``, z of the rows ``(R+1,)``, heights ``(M, R+1, n+1)`` and the x, y, w rows
+    of the matrices ``(B, 3, 4)``."""
     n = hf.n
-    dt = hf.y.dtype
     dev = hf.y.device
-    x = hf.xz(torch.arange(n + 1, device=dev))  # (n+1,)
-    z = hf.xz(torch.arange(r0, r1 + 1, device=dev))  # (R+1,)
-    y = hf.y[:, r0:r1 + 1]  # (M, R+1, n+1)
-    rows = mats[:, [0, 1, 3], :].to(dt)  # (B, 3, 4): x, y, w rows of the matrix
-    # clip = row . (x, y, z, 1), separable in x and z
+    x = hf.xz(torch.arange(n + 1, device=dev))
+    z = hf.xz(torch.arange(r0, r1 + 1, device=dev))
+    return x, z, hf.y[:, r0:r1 + 1], mats[:, [0, 1, 3], :].to(hf.y.dtype)
+
+
+def lattice_clip_planar(x, z, y, rows) -> torch.Tensor:
+    """Clip-space (x, y, w) ``(B, 3, R+1, n+1)`` of a lattice block (see :func:`lattice_block`):
+    ``clip = row . (x, y, z, 1)``, separable in x and z."""
     cx = rows[:, :, 0, None, None] * x[None, None, None, :]
     cz = rows[:, :, 2, None, None] * z[None, None, :, None] + rows[:, :, 3, None, None]
-    clip = cx + cz + rows[:, :, 1, None, None] * y[:, None]  # (B, 3, R+1, n+1)
-    return clip.permute(0, 2, 3, 1)
+    return cx + cz + rows[:, :, 1, None, None] * y[:, None]

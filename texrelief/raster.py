@@ -29,7 +29,7 @@ import torch
 
 from ._compile import maybe_compiled
 from .cameras import FAR, NEAR, pixel_centre_ndc
-from .grid import Heightfield, lattice_clip
+from .grid import Heightfield, lattice_block, lattice_clip_planar
 
 EMPTY = torch.iinfo(torch.int64).max
 #: candidate (triangle, pixel) pairs processed at once
@@ -144,6 +144,14 @@ def _vertex_records(x, y, ww, h: int, w: int):
     bw, bh = back * (w + 2), back * (h + 2)
     clo, chi, rlo, rhi = clo + bw, chi - bw, rlo + bh, rhi - bh
     return torch.stack([x, y, ww, clo, chi, rlo, rhi, fx, fy])
+
+
+@maybe_compiled
+def _lattice_records(x, z, y, rows, h: int, w: int):
+    """:func:`_vertex_records` of a lattice block (:func:`~texrelief.grid.lattice_block`),
+    projected in the same call (compiled, one pass)."""
+    clip = lattice_clip_planar(x, z, y, rows)  # (B, 3, R+1, n+1)
+    return _vertex_records.eager(clip[:, 0], clip[:, 1], clip[:, 2], h, w)
 
 
 #: boxes up to 16 x 16 pixels are tested as dense blocks, grouped by these widths and heights
@@ -502,8 +510,7 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     r1 = 0
     while r1 < n:
         r0, r1 = r1, min(n, r1 + rows)
-        clip = lattice_clip(hf, mats, r0, r1)  # (B, R+1, n+1, 3), planar in memory
-        vrec = _vertex_records(clip[..., 0], clip[..., 1], clip[..., 2], h, w)  # (9, B, R+1, n+1)
+        vrec = _lattice_records(*lattice_block(hf, mats, r0, r1), h, w)  # (9, B, R+1, n+1)
         if pretest:  # fine grids: most quads hold no centre; classify the others, compacted
             q = _quad_keep(vrec, w, h).view(-1).nonzero()[:, 0]  # (view R + i) n + j
             vi = q // n
