@@ -513,70 +513,86 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
         vrec = _lattice_records(*lattice_block(hf, mats, r0, r1), h, w)  # (9, B, R+1, n+1)
         if pretest:  # fine grids: most quads hold no centre; classify the others, compacted
             q = _quad_keep(vrec, w, h).view(-1).nonzero()[:, 0]  # (view R + i) n + j
-            vi = q // n
-            base = vi * (n + 1) + (vi // (r1 - r0)) * (n + 1) + (q - vi * n)  # v00 in the block's lattice
-            corners = torch.cat([base, base + 1, base + (n + 1), base + (n + 2)])
-            quads = vrec.view(_VREC, -1).index_select(1, corners)  # (9, 4 Q): v00, v01, v10, v11
-            cls = torch.stack(_grid_classes(*quads.view(_VREC, 4, -1).unbind(1), w, h, True)).view(-1)
+            cls = _classes_at(vrec.view(_VREC, -1), q, n, r1 - r0, w, h).view(-1)  # (2, Q)
         else:
             v = vrec
-            quads, q = None, None
+            q = None
             cls = torch.stack(_grid_classes(v[:, :, :-1, :-1], v[:, :, :-1, 1:], v[:, :, 1:, :-1], v[:, :, 1:, 1:],
                                             w, h, False), 1).view(-1)  # (B, 2, R, n)
         counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
         kept = sum(counts[:_DROPPED])
         if kept:
-            _draw_block(vrec, quads, q, cls, counts, kept, r0, r1 - r0, n, h, w, zbuf, triangles_per_block)
+            _draw_block(vrec, q, cls, counts, kept, r0, r1 - r0, n, h, w, zbuf, triangles_per_block)
         # next block: about triangles_per_block survivors at this block's keep rate (fine grids keep few)
         rate = kept / (2.0 * b * (r1 - r0) * n)
         rows = max(1, min(max_rows, int(triangles_per_block / max(rate, 1e-3) // (2 * n * b))))
     return zbuf
 
 
-def _draw_block(vrec, quads, q, cls, counts: list, kept: int, r0: int, nrows: int, n: int, h: int, w: int,
+def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: int, h: int, w: int,
                 zbuf: torch.Tensor, triangles_per_block: int) -> None:
     """Set up and draw the ``kept`` classified triangles of a lattice block, in class order.
 
-    ``cls`` is flat over ``(B, 2, R, n)`` (``quads`` None), or over ``(2, Q)`` for the quads
-    ``q`` kept by :func:`_quad_keep` whose corner records are ``quads (9, 4 Q)``.
+    ``cls`` is flat over ``(B, 2, R, n)`` (``q`` None), or over ``(2, Q)`` for the quads ``q``
+    kept by :func:`_quad_keep`.
     """
     # classes contiguous (stable: views in order), dropped cut
     order, counts = _merge_rare(torch.argsort(cls, stable=True)[:kept], counts)
-    if quads is None:
+    src = vrec.view(_VREC, -1)
+    ncross = counts[_CROSS]
+    boxed = kept - ncross  # dense and large classes, then the near-plane crossings
+    for p0 in range(0, boxed, triangles_per_block):
+        part = order[p0:min(p0 + triangles_per_block, boxed)]
+        rec, irec = _setup_sorted(src, part, q, n, nrows, r0, h, w)
+        _draw_classes(rec, irec, counts, p0, h, w, zbuf)
+    if ncross:  # rare: their boxes come from the part in front of the near plane
+        corners, view, tid = _sorted_corners(order[boxed:kept], q, n, nrows, r0)
+        _rasterize_records(*(src[:_SETUP_ROWS].index_select(1, c) for c in corners), view, tid, h, w, zbuf)
+
+
+def _quad_base(q, n: int, nrows: int):
+    """View and lattice index of corner v00 in the block's ``(B, R+1, n+1)`` lattice of quads
+    ``q = (view R + i) n + j``."""
+    vi = q // n
+    view = vi // nrows
+    return view, (vi + view) * (n + 1) + (q - vi * n)
+
+
+def _sorted_corners(order, q, n: int, nrows: int, r0: int):
+    """Lattice indices of the corners (see grid.py: (v00, v01, v10) for half 0, (v01, v11, v10)
+    for half 1), view and recorded id of the triangles ``order`` of a block: indices into
+    ``(B, 2, R, n)`` (``q`` None) or into ``(2, Q)`` over the kept quads ``q``."""
+    if q is None:
         per_view = 2 * nrows * n
         view = order // per_view
         rem = order - view * per_view
         half = rem // (nrows * n)
-        qq = rem - half * (nrows * n)
-        i = qq // n
-        j = qq - i * n
-        base = (view * (nrows + 1) + i) * (n + 1) + j  # v00 of the quad in the block's lattice
-        # the corners (see grid.py): (v00, v01, v10) for half 0, (v01, v11, v10) for half 1
-        corners = (base + half, base + 1 + half * (n + 1), base + (n + 1))
-        src = vrec.view(_VREC, -1)
+        qq = rem - half * (nrows * n) + view * (nrows * n)  # (view R + i) n + j
     else:
         nq = q.shape[0]
         half = order // nq
-        k = order - half * nq
-        qq = q.index_select(0, k)  # (view R + i) n + j
-        vi = qq // n
-        j = qq - vi * n
-        view = vi // nrows
-        i = vi - view * nrows
-        # columns of corners v00, v01, v10, v11 of quad k are k, Q + k, 2 Q + k, 3 Q + k
-        corners = (k + half * nq, k + (1 + 2 * half) * nq, k + 2 * nq)
-        src = quads
-    recs = [src[:_SETUP_ROWS].index_select(1, c) for c in corners]
-    tid = 2 * ((i + r0) * n + j) + half
-    ncross = counts[_CROSS]
-    boxed = kept - ncross  # dense and large classes, then the near-plane crossings
-    for p0 in range(0, boxed, triangles_per_block):
-        sl = slice(p0, min(p0 + triangles_per_block, boxed))
-        rec, irec = _setup(*(r[:, sl] for r in recs), view[sl], tid[sl], h, w)
-        _draw_classes(rec, irec, counts, p0, h, w, zbuf)
-    if ncross:  # rare: their boxes come from the part in front of the near plane
-        sl = slice(boxed, kept)
-        _rasterize_records(*(r[:, sl] for r in recs), view[sl], tid[sl], h, w, zbuf)
+        qq = q.index_select(0, order - half * nq)
+    view, base = _quad_base(qq, n, nrows)
+    ij = qq - view * (nrows * n)  # i n + j within the block
+    corners = (base + half, base + 1 + half * (n + 1), base + (n + 1))
+    return corners, view, 2 * (ij + r0 * n) + half
+
+
+@maybe_compiled
+def _setup_sorted(src, order, q, n: int, nrows: int, r0: int, h: int, w: int):
+    """:func:`_setup` of the triangles ``order`` of a block (see :func:`_sorted_corners`), their
+    corners gathered from the block's vertex records ``src (9, V)`` (compiled, in the same pass)."""
+    corners, view, tid = _sorted_corners(order, q, n, nrows, r0)
+    return _setup.eager(*(src[:_SETUP_ROWS].index_select(1, c) for c in corners), view, tid, h, w)
+
+
+@maybe_compiled
+def _classes_at(src, q, n: int, nrows: int, w: int, h: int):
+    """``(2, Q)`` :func:`_grid_classes` (with the pre-test) of the quads ``q`` of a block, their
+    corners gathered from the block's vertex records ``src (9, V)``."""
+    base = _quad_base(q, n, nrows)[1]
+    corners = (base, base + 1, base + (n + 1), base + (n + 2))
+    return torch.stack(_grid_classes.eager(*(src.index_select(1, c) for c in corners), w, h, True))
 
 
 #: relative margin of the screen-space pre-test of :func:`_grid_classes` (the exact test decides
