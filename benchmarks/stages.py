@@ -7,7 +7,7 @@ Stages, timed separately on one chunk holding every view (median of 5 after a wa
 ``prep`` (padded maps, heightfield), ``raster`` (z-buffer), ``surface`` (G-buffer of the drawn
 pixels), ``shade`` (parallax, map fetches, Phong), ``assemble`` (images); then ``render`` as a whole
 (chunked as render() chunks). The raster line is split into the lattice cull (``_quad_keep``, fine grids),
-the per-triangle classes (``_grid_classes``),
+the per-triangle classes (``_grid_classes`` / ``_classes_at``),
 the per-triangle set-up (with the number of triangles that reach it) and the dense candidate tests.
 """
 import argparse
@@ -59,9 +59,10 @@ def main():
             t0 = time.perf_counter()
             out = fn(*a, **k)
             split[name] += time.perf_counter() - t0
-            if name == "setup":
-                split["triangles"] += a[0].shape[1]
+            if name == "setup":  # _setup's corner records (7, T), or _setup_sorted's triangle list (T,)
+                split["triangles"] += a[0].shape[1] if fn.__name__ == "_setup" else a[1].shape[0]
             return out
+        wrapper.eager = getattr(fn, "eager", fn)  # calls through .eager (from other timed parts) are not counted twice
         return wrapper
 
     with _flush_denormals(), compiling(args.compile):
@@ -69,18 +70,21 @@ def main():
         print(f"prep      {t:8.2f} ms/view")
         t, z = median_ms(lambda: R.rasterize_grid(prep.hf, cams), nv)
         print(f"raster    {t:8.2f} ms/view")
-        parts = {"keep": "_quad_keep", "classes": "_grid_classes", "setup": "_setup", "dense": "_dense_keys"}
-        saved = {k: getattr(R, f) for k, f in parts.items()}
-        for k, f in parts.items():
-            setattr(R, f, timed(k, saved[k]))
+        parts = {"_quad_keep": "keep", "_grid_classes": "classes", "_classes_at": "classes", "_setup": "setup",
+                 "_setup_sorted": "setup", "_dense_keys": "dense"}
+        saved = {f: getattr(R, f) for f in parts}
+        for f, k in parts.items():
+            setattr(R, f, timed(k, saved[f]))
         try:
+            R.rasterize_grid(prep.hf, cams)  # compiled: the wrappers are new globals, so this recompiles
+            split.update(dict.fromkeys(split, 0))
             R.rasterize_grid(prep.hf, cams)  # one more pass, timing its parts
         finally:
-            for k, f in parts.items():
-                setattr(R, f, saved[k])
-        print(f"  cull {split['keep'] * 1000 / nv:8.2f}   classes {split['classes'] * 1000 / nv:8.2f}   set-up {split['setup'] * 1000 / nv:8.2f} "
-              f"({split['triangles'] / nv:.0f} triangles per view)   dense candidates "
-              f"{split['dense'] * 1000 / nv:8.2f}   (one pass)")
+            for f in parts:
+                setattr(R, f, saved[f])
+        print(f"  cull {split['keep'] * 1000 / nv:8.2f}   classes {split['classes'] * 1000 / nv:8.2f}   "
+              f"set-up {split['setup'] * 1000 / nv:8.2f} ({split['triangles'] / nv:.0f} triangles per view)   "
+              f"dense candidates {split['dense'] * 1000 / nv:8.2f}   (one pass)")
         derivatives = scene.filtering != "bilinear"
         t, surf = median_ms(lambda: grid_surface(prep.hf, prep.vnormals, cams, z, derivatives=derivatives), nv)
         print(f"surface   {t:8.2f} ms/view   ({surf.index.numel() / nv:.0f} drawn pixels per view)")
