@@ -41,11 +41,16 @@ def test_default_scene(benchmark, threads, stones, views, compile_):
 
 
 @pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
-@pytest.mark.parametrize("mode", ["none", "offset", "occlusion", "relief"])
+@pytest.mark.parametrize("mode", ["none", "offset", "occlusion", "occlusion-adaptive", "relief"])
 def test_parallax(benchmark, threads, bricks, mode, compile_):
-    """Flat bricks, 16 views at 256x256: each parallax mode (32 layers) against none."""
+    """Flat bricks, 16 views at 256x256: each parallax mode (32 layers) against none.
+
+    ``occlusion-adaptive`` is Tatarchuk's POM: 32 layers at grazing angles down to 8 seen from
+    above (``parallax.min_layers``), the count each pixel marches."""
     benchmark.group = "parallax-256"
-    scene = Scene(material=bricks, displace=False, parallax=Parallax(mode=mode, layers=32))
+    par = Parallax(mode="occlusion", layers=32, min_layers=8) if mode == "occlusion-adaptive" else \
+        Parallax(mode=mode, layers=32)
+    scene = Scene(material=bricks, displace=False, parallax=par)
     cams = orbit(16)
     run_views(benchmark, lambda: render(scene, cams, compile=compile_), 16, threads, mode=mode, compile=compile_)
 

@@ -201,3 +201,38 @@ def test_min_layers_key_and_errors():
         scene_from_dict({"parallax": {"mode": "occlusion", "layers": 16, "min_layers": 17}})
     with pytest.raises(TexreliefError, match="parallax.min_layers"):
         scene_from_dict({"parallax": {"mode": "occlusion", "min_layers": 0}})
+
+
+@pytest.mark.parametrize("mode,min_layers", [("steep", None), ("occlusion", None), ("relief", None),
+                                             ("occlusion", 4), ("relief", 6)])
+@pytest.mark.parametrize("per_view_maps", [False, True])
+def test_march_compaction_changes_nothing(mode, min_layers, per_view_maps):
+    """The march drops rays that have hit from its working set; a fetch that cannot be subset
+    (a plain callable) marches every ray to the end: both give exactly the same uv'."""
+    from texrelief.parallax import march
+    from texrelief.sampling import PointSampler, prepare
+    g = torch.Generator().manual_seed(3)
+    m = 3 if per_view_maps else 1
+    h = torch.nn.functional.interpolate(torch.rand(m, 1, 5, 5, generator=g, dtype=F64), size=(24, 24),
+                                        mode="bicubic", align_corners=False).clamp(0, 1)
+    counts = [700, 0, 500] if per_view_maps else [1200]
+    n = sum(counts)
+    uv = torch.rand(n, 2, generator=g, dtype=F64)
+    v = torch.randn(n, 3, generator=g, dtype=F64)
+    v[:, 2] = v[:, 2].abs() + 0.05  # from grazing to straight above
+    v_t = v / v.norm(dim=1, keepdim=True)
+    sampler = PointSampler(prepare(h), counts)
+    plain = lambda x: sampler(x)  # noqa: E731  (no .subset: no compaction)
+    refine = {"steep": "none", "occlusion": "linear", "relief": "bisect"}[mode]
+    subsets = []
+
+    class Counting(PointSampler):
+        def subset(self, idx):
+            subsets.append(idx.numel())
+            return super().subset(idx)
+
+    a = march(uv, v_t, Counting(prepare(h), counts), 0.2, 24, refine, min_layers)
+    b = march(uv, v_t, plain, 0.2, 24, refine, min_layers)
+    assert subsets and subsets[-1] < n / 2  # the working set did shrink
+    assert torch.equal(a, b)
+    assert (a - uv).abs().max() > 1e-3  # the relief shifts uv

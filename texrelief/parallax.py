@@ -15,7 +15,7 @@ from typing import Callable
 import torch
 
 from ._compile import maybe_compiled
-from .shading import normalize3, stack_last
+from .shading import normalize3, stack_last, take_rows
 
 HeightFetch = Callable[[torch.Tensor], torch.Tensor]
 
@@ -69,31 +69,55 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     d = _per_height(v_t)
     n = int(layers)
     per_pixel = min_layers is not None and int(min_layers) < n
+    n_px = None
     if per_pixel:  # (..., 1) layer count of each pixel, as a float (exact small integers)
         n_px = torch.round(n + (int(min_layers) - n) * v_t[..., 2:3].detach().abs().clamp(max=1))
     tol = _HIT_ULPS * torch.finfo(uv.dtype).eps * (scale.detach() if isinstance(scale, torch.Tensor) else scale)
-    found = torch.zeros(uv.shape[:-1] + (1,), dtype=uv.dtype, device=uv.device)  # 1 once hit (a float flag)
-    h_hit = torch.zeros_like(found)             # ray height H_k at the hit
-    gap_prev = torch.zeros_like(h_hit)          # H_{k-1} - s h(uv_{k-1})
-    gap_at_prev = torch.zeros_like(h_hit)       # recorded at the hit: the gap above
-    gap_at_hit = torch.zeros_like(h_hit)        # recorded at the hit: the gap below (<= 0)
-    first = torch.zeros_like(found)             # the hit is at k = 0
-    at_offset = getattr(height, "at_offset", None)
+    shape = uv.shape[:-1] + (1,)
+    # records of the first hit, one row per pixel: ray height H_k at the hit, the gap above it
+    # (H_{k-1} - s h(uv_{k-1})) and the gap at it (<= 0), and whether it is at k = 0
+    h_hit, gap_at_prev, gap_at_hit = (torch.zeros(shape, dtype=uv.dtype, device=uv.device) for _ in range(3))
+    first = torch.zeros(shape, dtype=torch.bool, device=uv.device)
+    # The rays still marching: finished ones are dropped from the working set now and then
+    # ("compaction"; exact, a hit's records are final), so the work follows the rays left, as
+    # the per-pixel loop of a shader does. Only for samplers that can be subset, without autograd.
+    compact = hasattr(height, "subset") and uv.dim() == 2 and not _wants_grad(uv, v_t, scale, height)
+    idx = None  # rows of the working set (None: all)
+    w_uv, w_d, w_n, w_height = uv, d, n_px, height
+    found = torch.zeros(shape, dtype=uv.dtype, device=uv.device)  # 1 once hit (a float flag)
+    w_h, w_gp, w_gh = h_hit, gap_at_prev, gap_at_hit
+    gap_prev = torch.zeros_like(found)
     for k in range(n + 1):
         if per_pixel:
-            hk = scale * (1.0 - k / n_px).clamp(min=0)
+            hk = scale * (1.0 - k / w_n).clamp(min=0)
         else:  # a 0-d tensor: torch.compile would specialise on a Python float, once per layer
             hk = torch.full((), 1.0 - k / n, dtype=uv.dtype, device=uv.device) * scale
-        surf = at_offset(uv, hk, d) if at_offset is not None else height(uv + hk * d)
-        force = (k >= n_px).to(uv.dtype) if per_pixel else None
-        gap, new, found, h_hit, gap_at_prev, gap_at_hit = _record_hit(
-            hk, surf, scale, tol, k == n, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit)
+        at_offset = getattr(w_height, "at_offset", None)
+        surf = at_offset(w_uv, hk, w_d) if at_offset is not None else w_height(w_uv + hk * w_d)
+        force = (k >= w_n).to(uv.dtype) if per_pixel else None
+        gap, new, found, w_h, w_gp, w_gh = _record_hit(hk, surf, scale, tol, k == n, force, found, w_h,
+                                                       gap_prev, w_gp, w_gh)
         if k == 0:
-            first = new
+            first = new > 0
         gap_prev = gap
-        if k % 8 == 7 and bool(found.all()):
+        if not compact:
+            if k % 8 == 7 and bool(found.all()):
+                break
+            continue
+        if k == n or k % 4 != 3:
+            continue
+        done = int(found.sum())
+        if done == found.shape[0]:
             break
-    first = first > 0
+        if 2 * done >= found.shape[0]:  # at least half of the working set has hit
+            _write_back(idx, (h_hit, gap_at_prev, gap_at_hit), (w_h, w_gp, w_gh))
+            keep = (found[:, 0] == 0).nonzero()[:, 0]
+            idx = keep if idx is None else idx.index_select(0, keep)
+            w_uv, w_d, gap_prev, w_h, w_gp, w_gh, found = (
+                take_rows(t, keep) for t in (w_uv, w_d, gap_prev, w_h, w_gp, w_gh, found))
+            w_n = None if w_n is None else w_n.index_select(0, keep)
+            w_height = height.subset(idx)
+    _write_back(idx, (h_hit, gap_at_prev, gap_at_hit), (w_h, w_gp, w_gh))
     if refine == "none":
         return uv + h_hit * d
     step = scale / n_px if per_pixel else scale / n
@@ -117,6 +141,18 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         raise ValueError(f"march(): unknown refine {refine!r}")
     hstar = torch.where(first, h_hit, hstar)
     return uv + hstar * d
+
+
+def _write_back(idx, full, part) -> None:
+    """Copy the working set's records ``part`` into rows ``idx`` of ``full`` (None: they are
+    the same tensors)."""
+    if idx is None:
+        for f, p in zip(full, part):
+            if f is not p:
+                f.copy_(p)
+        return
+    for f, p in zip(full, part):
+        f.index_copy_(0, idx, p)
 
 
 @maybe_compiled

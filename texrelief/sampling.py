@@ -115,6 +115,15 @@ class PointSampler:
     def __call__(self, uv: torch.Tensor) -> torch.Tensor:
         return self._fetch(uv, uv_to_grid(uv, self.pm.h, self.pm.w) if uv.shape[0] else None)
 
+    def subset(self, idx: torch.Tensor) -> "PointSampler":
+        """The sampler of the points ``idx`` (sorted, as the points are) of this one's."""
+        counts = None
+        if self.counts is not None:
+            ends = torch.tensor(self.counts, device=idx.device).cumsum(0)
+            view = torch.searchsorted(ends, idx, right=True)
+            counts = torch.bincount(view, minlength=len(self.counts)).tolist()
+        return PointSampler(self.pm, counts, self.pieces)
+
     def at_offset(self, uv: torch.Tensor, t: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         """``self(uv + t * d)``, the offset fused into the coordinate computation (the
         parallax march's fetch)."""
