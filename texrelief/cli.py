@@ -161,9 +161,10 @@ def _render(args) -> int:
     from .render import available_memory
     budget = parse_size(args.max_memory) if args.max_memory else available_memory(device) // 2
     compile_s = None
-    if args.compile:  # compile on two views first (torch.compile specialises sizes of 1), so that the
-        t0 = time.perf_counter()  # line below times the rendering alone
-        render(scene, cams[:2], batch_size=args.batch, max_memory=budget, compile=True)
+    if args.compile:  # compile on two views, then on up to 16 (torch.compile specialises sizes of 1 and
+        t0 = time.perf_counter()  # sizes that happen to be equal; more views reach more code paths, each
+        for k in sorted({2, min(len(cams), 16)}):  # compiled on first use), so the line below times the rendering
+            render(scene, cams[:k], batch_size=args.batch, max_memory=budget, compile=True)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         compile_s = time.perf_counter() - t0

@@ -507,18 +507,19 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     rows = max(1, min(max_rows, triangles_per_block // max(1, 2 * n * b)))
     # the screen-space pre-test pays where triangles are about a pixel or smaller
     pretest = 2 * n * n >= h * w // 2
+    lut = _class_table(hf.y.device)  # (an argument of the compiled calls: a cache lookup in them would be a guard)
     r1 = 0
     while r1 < n:
         r0, r1 = r1, min(n, r1 + rows)
         vrec = _lattice_records(*lattice_block(hf, mats, r0, r1), h, w)  # (9, B, R+1, n+1)
         if pretest:  # fine grids: most quads hold no centre; classify the others, compacted
             q = _quad_keep(vrec, w, h).view(-1).nonzero()[:, 0]  # (view R + i) n + j
-            cls = _classes_at(vrec.view(_VREC, -1), q, n, r1 - r0, w, h).view(-1)  # (2, Q)
+            cls = _classes_at(vrec.view(_VREC, -1), q, lut, n, r1 - r0, w, h).view(-1)  # (2, Q)
         else:
             v = vrec
             q = None
             cls = torch.stack(_grid_classes(v[:, :, :-1, :-1], v[:, :, :-1, 1:], v[:, :, 1:, :-1], v[:, :, 1:, 1:],
-                                            w, h, False), 1).view(-1)  # (B, 2, R, n)
+                                            lut, w, h, False), 1).view(-1)  # (B, 2, R, n)
         counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
         kept = sum(counts[:_DROPPED])
         if kept:
@@ -587,12 +588,12 @@ def _setup_sorted(src, order, q, n: int, nrows: int, r0: int, h: int, w: int):
 
 
 @maybe_compiled
-def _classes_at(src, q, n: int, nrows: int, w: int, h: int):
+def _classes_at(src, q, lut, n: int, nrows: int, w: int, h: int):
     """``(2, Q)`` :func:`_grid_classes` (with the pre-test) of the quads ``q`` of a block, their
     corners gathered from the block's vertex records ``src (9, V)``."""
     base = _quad_base(q, n, nrows)[1]
     corners = (base, base + 1, base + (n + 1), base + (n + 2))
-    return torch.stack(_grid_classes.eager(*(src.index_select(1, c) for c in corners), w, h, True))
+    return torch.stack(_grid_classes.eager(*(src.index_select(1, c) for c in corners), lut, w, h, True))
 
 
 #: relative margin of the screen-space pre-test of :func:`_grid_classes` (the exact test decides
@@ -644,12 +645,12 @@ def _quad_keep(vrec: torch.Tensor, w: int, h: int) -> torch.Tensor:
 
 
 @maybe_compiled
-def _grid_classes(v00, v01, v10, v11, w: int, h: int, pretest: bool = True) -> tuple:
+def _grid_classes(v00, v01, v10, v11, lut, w: int, h: int, pretest: bool = True) -> tuple:
     """Size classes (uint8, the shape of the records' trailing dimensions) of triangle half 0
     and half 1 of quads with corner vertex records ``v00 .. v11 (9, ...)``: :func:`_classify`
     of its box of pixel centres where its corners are all in front of the near plane,
     ``_CROSS`` where it crosses the plane, ``_DROPPED`` where it is behind or its box holds no
-    centre -- the class :func:`_setup` gives.
+    centre -- the class :func:`_setup` gives (``lut``: :func:`_class_table`).
 
     With ``pretest``, a triangle whose box holds exactly one centre (most of them on fine
     grids) is also tested against that centre in screen space, from the corners' pixel
@@ -657,7 +658,6 @@ def _grid_classes(v00, v01, v10, v11, w: int, h: int, pretest: bool = True) -> t
     a conservative cull; the exact homogeneous test decides every triangle kept.
     """
     vs = (v00, v01, v10, v11)
-    lut = _class_table(v00.device)
     out = []
     for k in ((0, 1, 2), (1, 3, 2)):  # the corners of half 0 and half 1
         a, b, c = (vs[m] for m in k)
