@@ -59,7 +59,10 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     The ray is sampled at heights ``H_k = s (1 - k / n)``, k = 0..n, at
     ``uv_k = uv + H_k d`` with ``d = v_t.xy / (2 v_t.z)``; the first k where
     ``H_k <= s h(uv_k)`` is the hit (k = n, the base, always hits; a hit at
-    k = 0 is kept as is). Fixed-count masked iterations keep the batch vectorised.
+    k = 0 is kept as is). Fixed-count masked iterations keep the batch vectorised; with a
+    fetch that can be subset (a :class:`~texrelief.sampling.PointSampler`, no autograd), the rays
+    that have hit leave the working set every 4 layers once half of it has (exact: a hit's
+    records are final), so the cost follows the rays still marching.
 
     ``min_layers`` (< ``layers``) makes n a per-pixel count adapting to the view angle
     (Tatarchuk): ``n = round(layers + (min_layers - layers) |v_t.z|)``; the loop still runs
