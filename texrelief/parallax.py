@@ -26,6 +26,10 @@ _MIN_VZ = 1e-6
 #: surface: bilinear weights that sum to 1 - 1 ulp must not turn a plateau at h = 1 (exact in a
 #: texture unit's lerps) into a miss at k = 0
 _HIT_ULPS = 4
+#: the march looks at its working set every this many layers and drops the rays that have hit
+#: once they are at least this fraction of it (see :func:`march`)
+COMPACT_EVERY = 4
+COMPACT_FRACTION = 0.5
 
 
 def tangent_view(eye: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
@@ -107,12 +111,12 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
             if k % 8 == 7 and bool(found.all()):
                 break
             continue
-        if k == n or k % 4 != 3:
+        if k == n or k % COMPACT_EVERY != COMPACT_EVERY - 1:
             continue
         done = int(found.sum())
         if done == found.shape[0]:
             break
-        if 2 * done >= found.shape[0]:  # at least half of the working set has hit
+        if done >= COMPACT_FRACTION * found.shape[0]:  # enough of the working set has hit
             _write_back(idx, (h_hit, gap_at_prev, gap_at_hit), (w_h, w_gp, w_gh))
             keep = (found[:, 0] == 0).nonzero()[:, 0]
             idx = keep if idx is None else idx.index_select(0, keep)
