@@ -235,13 +235,20 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     rows.append(det.abs().to(dt))
     # one stack, not row-by-row writes (which torch.compile turns into a select over every row)
     rec = torch.stack(rows)
-    c0 = torch.minimum(torch.minimum(r0[_CLO], r1[_CLO]), r2[_CLO]).long().clamp(0, w - 1)
-    c1 = torch.maximum(torch.maximum(r0[_CHI], r1[_CHI]), r2[_CHI]).long().clamp(max=w - 1)
-    rr0 = torch.minimum(torch.minimum(r0[_RLO], r1[_RLO]), r2[_RLO]).long().clamp(0, h - 1)
-    rr1 = torch.maximum(torch.maximum(r0[_RHI], r1[_RHI]), r2[_RHI]).long().clamp(max=h - 1)
+    c0, c1, rr0, rr1 = (x.long() for x in _corner_span(r0, r1, r2))
+    c0, c1, rr0, rr1 = c0.clamp(0, w - 1), c1.clamp(max=w - 1), rr0.clamp(0, h - 1), rr1.clamp(max=h - 1)
     nr, nc = rr1 - rr0 + 1, c1 - c0 + 1
     irec = torch.stack([tid, view * (h * w) + rr0 * w + c0, rr0, c0, nr, nc])
     return rec, irec
+
+
+def _corner_span(a, b, c):
+    """The first and last column and row of pixel centres that the corners' vertex records
+    ``a, b, c`` reach (``min _CLO, max _CHI, min _RLO, max _RHI``; not clamped to the image)."""
+    return (torch.minimum(torch.minimum(a[_CLO], b[_CLO]), c[_CLO]),
+            torch.maximum(torch.maximum(a[_CHI], b[_CHI]), c[_CHI]),
+            torch.minimum(torch.minimum(a[_RLO], b[_RLO]), c[_RLO]),
+            torch.maximum(torch.maximum(a[_RHI], b[_RHI]), c[_RHI]))
 
 
 def _classify(nr, nc, ok):
@@ -473,6 +480,8 @@ def _triangles_per_block(device) -> int:
         return 1 << 20
     threads = torch.get_num_threads()
     return TRIANGLES_PER_BLOCK if threads <= 1 else TRIANGLES_PER_BLOCK * 2 * threads
+
+
 #: quad-views of the lattice projected at once on a CPU, per thread; on CUDA ``1 << 21``
 QUADS_PER_BLOCK = 1 << 16
 
@@ -650,7 +659,8 @@ def _grid_classes(v00, v01, v10, v11, lut, w: int, h: int, pretest: bool = True)
     and half 1 of quads with corner vertex records ``v00 .. v11 (9, ...)``: :func:`_classify`
     of its box of pixel centres where its corners are all in front of the near plane,
     ``_CROSS`` where it crosses the plane, ``_DROPPED`` where it is behind or its box holds no
-    centre -- the class :func:`_setup` gives (``lut``: :func:`_class_table`).
+    centre -- the class :func:`_classify` gives the box :func:`_setup` records (``lut``:
+    :func:`_class_table`).
 
     With ``pretest``, a triangle whose box holds exactly one centre (most of them on fine
     grids) is also tested against that centre in screen space, from the corners' pixel
@@ -664,10 +674,8 @@ def _grid_classes(v00, v01, v10, v11, lut, w: int, h: int, pretest: bool = True)
         fa, fb, fc = a[_VW] >= NEAR, b[_VW] >= NEAR, c[_VW] >= NEAR
         f_all = fa & fb & fc
         cross = (fa | fb | fc) & ~f_all
-        c0 = torch.minimum(torch.minimum(a[_CLO], b[_CLO]), c[_CLO]).clamp(0, w - 1)
-        c1 = torch.maximum(torch.maximum(a[_CHI], b[_CHI]), c[_CHI]).clamp(max=w - 1)
-        r0 = torch.minimum(torch.minimum(a[_RLO], b[_RLO]), c[_RLO]).clamp(0, h - 1)
-        r1 = torch.maximum(torch.maximum(a[_RHI], b[_RHI]), c[_RHI]).clamp(max=h - 1)
+        c0, c1, r0, r1 = _corner_span(a, b, c)
+        c0, c1, r0, r1 = c0.clamp(0, w - 1), c1.clamp(max=w - 1), r0.clamp(0, h - 1), r1.clamp(max=h - 1)
         nc, nr = (c1 - c0 + 1).clamp(0, 17), (r1 - r0 + 1).clamp(0, 17)  # 17: past the largest level
         drop = ~f_all
         if pretest:  # the box's only centre (c0, r0) against the triangle, in pixel units
