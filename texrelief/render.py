@@ -401,13 +401,11 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = No
             img.zero_()
         at = flat_at.get(nc)
         if at is None:  # pixel p of view v, channel k: (v C + k) HW + p = index + (C - 1) HW v + k HW
-            at = index if nc == 1 else index + view * ((nc - 1) * hw)
-            if nc > 1:
-                at = (at[None] + torch.arange(0, nc * hw, hw, device=dev)[:, None]).view(-1)
+            at = index if nc == 1 else \
+                ((index + view * ((nc - 1) * hw))[None] + torch.arange(0, nc * hw, hw, device=dev)[:, None]).view(-1)
             flat_at[nc] = at
         # one copy per image, channel-major: the planar (N, C) results are (C, N) in memory
-        src = v.t() if v.dim() == 2 else v
-        img.view(-1).index_copy_(0, at, src.reshape(-1))
+        img.view(-1).index_copy_(0, at, v.t().reshape(-1))
         images[name] = img
     mask = dest.get("mask")
     mask = torch.zeros(b, h, w, dtype=torch.bool, device=dev) if mask is None else mask.fill_(False)
