@@ -65,8 +65,9 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     ``H_k <= s h(uv_k)`` is the hit (k = n, the base, always hits; a hit at
     k = 0 is kept as is). Fixed-count masked iterations keep the batch vectorised; with a
     fetch that can be subset (a :class:`~texrelief.sampling.PointSampler`, no autograd), the rays
-    that have hit leave the working set every 4 layers once half of it has (exact: a hit's
-    records are final), so the cost follows the rays still marching.
+    that have hit leave the working set (every :data:`COMPACT_EVERY` layers, once they are
+    :data:`COMPACT_FRACTION` of it; exact: a hit's records are final), so the cost follows the
+    rays still marching.
 
     ``min_layers`` (< ``layers``) makes n a per-pixel count adapting to the view angle
     (Tatarchuk): ``n = round(layers + (min_layers - layers) |v_t.z|)``; the loop still runs
@@ -80,19 +81,17 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     if per_pixel:  # (..., 1) layer count of each pixel, as a float (exact small integers)
         n_px = torch.round(n + (int(min_layers) - n) * v_t[..., 2:3].detach().abs().clamp(max=1))
     tol = _HIT_ULPS * torch.finfo(uv.dtype).eps * (scale.detach() if isinstance(scale, torch.Tensor) else scale)
-    shape = uv.shape[:-1] + (1,)
-    # records of the first hit, one row per pixel: ray height H_k at the hit, the gap above it
-    # (H_{k-1} - s h(uv_{k-1})) and the gap at it (<= 0), and whether it is at k = 0
-    h_hit, gap_at_prev, gap_at_hit = (torch.zeros(shape, dtype=uv.dtype, device=uv.device) for _ in range(3))
-    first = torch.zeros(shape, dtype=torch.bool, device=uv.device)
     # The rays still marching: finished ones are dropped from the working set now and then
     # ("compaction"; exact, a hit's records are final), so the work follows the rays left, as
     # the per-pixel loop of a shader does. Only for samplers that can be subset, without autograd.
     compact = hasattr(height, "subset") and uv.dim() == 2 and not _wants_grad(uv, v_t, scale, height)
     idx = None  # rows of the working set (None: all)
+    records = None  # the full-size records, once the working set has shrunk
     w_uv, w_d, w_n, w_height = uv, d, n_px, height
-    found = torch.zeros(shape, dtype=uv.dtype, device=uv.device)  # 1 once hit (a float flag)
-    w_h, w_gp, w_gh = h_hit, gap_at_prev, gap_at_hit
+    found = torch.zeros(uv.shape[:-1] + (1,), dtype=uv.dtype, device=uv.device)  # 1 once hit (a float flag)
+    # records of the first hit, one row per ray: ray height H_k at the hit, the gap above it
+    # (H_{k-1} - s h(uv_{k-1})) and the gap at it (<= 0); and whether the hit is at k = 0 (first)
+    w_h, w_gp, w_gh = torch.zeros_like(found), torch.zeros_like(found), torch.zeros_like(found)
     gap_prev = torch.zeros_like(found)
     for k in range(n + 1):
         if per_pixel:
@@ -117,14 +116,14 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         if done == found.shape[0]:
             break
         if done >= COMPACT_FRACTION * found.shape[0]:  # enough of the working set has hit
-            _write_back(idx, (h_hit, gap_at_prev, gap_at_hit), (w_h, w_gp, w_gh))
+            records = _write_back(idx, records, (w_h, w_gp, w_gh))
             keep = (found[:, 0] == 0).nonzero()[:, 0]
             idx = keep if idx is None else idx.index_select(0, keep)
             w_uv, w_d, gap_prev, w_h, w_gp, w_gh, found = (
                 take_rows(t, keep) for t in (w_uv, w_d, gap_prev, w_h, w_gp, w_gh, found))
             w_n = None if w_n is None else w_n.index_select(0, keep)
             w_height = height.subset(idx)
-    _write_back(idx, (h_hit, gap_at_prev, gap_at_hit), (w_h, w_gp, w_gh))
+    h_hit, gap_at_prev, gap_at_hit = _write_back(idx, records, (w_h, w_gp, w_gh))
     if refine == "none":
         return uv + h_hit * d
     step = scale / n_px if per_pixel else scale / n
@@ -150,16 +149,14 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     return uv + hstar * d
 
 
-def _write_back(idx, full, part) -> None:
-    """Copy the working set's records ``part`` into rows ``idx`` of ``full`` (None: they are
-    the same tensors)."""
+def _write_back(idx, full, part):
+    """The full-size records with the working set's ``part`` written into their rows ``idx``
+    (``idx`` None: the working set is every row, and ``part`` is the full-size records)."""
     if idx is None:
-        for f, p in zip(full, part):
-            if f is not p:
-                f.copy_(p)
-        return
+        return part
     for f, p in zip(full, part):
         f.index_copy_(0, idx, p)
+    return full
 
 
 @maybe_compiled
