@@ -1,4 +1,4 @@
-"""Render speed: the default scene, parallax, the 1000x1000 grid, batching (issues 2 and 3).
+"""Render speed: the default scene, parallax, shadows, the 1000x1000 grid, batching (issues 2 and 3).
 
 Run ``pytest benchmarks/ --benchmark-only`` (see conftest.py for the environment
 variables). Set-up (materials, cameras) is outside the timed part; each case is
@@ -11,7 +11,7 @@ import os
 import pytest
 
 from conftest import DEVICE, run_views
-from texrelief import Cameras, Material, Parallax, Scene, render
+from texrelief import Cameras, Material, Parallax, Scene, Shadows, render
 
 COMPILE = [False, True] if os.environ.get("TEXRELIEF_BENCH_COMPILE") == "1" else [False]
 
@@ -53,6 +53,19 @@ def test_parallax(benchmark, threads, bricks, mode, compile_):
     scene = Scene(material=bricks, displace=False, parallax=par)
     cams = orbit(16)
     run_views(benchmark, lambda: render(scene, cams, compile=compile_), 16, threads, mode=mode, compile=compile_)
+
+
+@pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
+@pytest.mark.parametrize("shadows", ["off", "soft", "hard"])
+def test_shadows(benchmark, threads, bricks, shadows, compile_):
+    """Flat bricks with 32-layer occlusion, 16 views at 256x256: the relief's shadows on itself
+    (32 layers at grazing light, soft or hard) against none."""
+    benchmark.group = "shadows-256"
+    sh = Shadows(enabled=shadows != "off", softness=0.0 if shadows == "hard" else 1.0)
+    scene = Scene(material=bricks, displace=False, parallax=Parallax(mode="occlusion", layers=32), shadows=sh)
+    cams = orbit(16)
+    run_views(benchmark, lambda: render(scene, cams, compile=compile_), 16, threads, shadows=shadows,
+              compile=compile_)
 
 
 @pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")

@@ -1,12 +1,13 @@
 """The opt-in ``torch.compile`` path gives the eager result (same pixels drawn, same values to rounding).
 
 Compilation takes tens of seconds on a small CPU machine, so this is one test over the stages a
-render compiles (rasterizer set-up, candidate tests, fine-grid cull, G-buffer, Phong) with two
+render compiles (rasterizer set-up, candidate tests, fine-grid cull, G-buffer, parallax and shadow
+marches, Phong) with two
 scenes that between them reach every compiled function.
 """
 import torch
 
-from texrelief import Cameras, Material, Parallax, Scene, render
+from texrelief import Cameras, Material, Parallax, Scene, Shadows, render
 
 
 def test_compiled_render_matches_eager():
@@ -14,7 +15,7 @@ def test_compiled_render_matches_eager():
     stones = Material.preset("stones", size=64)
     scenes = [Scene(material=stones, grid=12),  # coarse: boxes of several pixels
               Scene(material=stones, grid=90, normal="geometry",  # fine: the screen-space pre-test is on
-                    parallax=Parallax(mode="occlusion", layers=8))]
+                    parallax=Parallax(mode="occlusion", layers=8), shadows=Shadows(enabled=True))]
     for scene in scenes:
         eager = render(scene, cams)
         comp = render(scene, cams, compile=True)

@@ -233,3 +233,35 @@ def test_gradcheck_soft_shadow(device):
     vis = f(tex, lt, h0)
     assert ((vis > 0) & (vis < 1)).any()  # some points in the penumbra, where the gradient is not 0
     assert torch.autograd.gradcheck(f, (tex, lt, h0))
+
+
+@pytest.mark.parametrize("softness", [0.0, 1.0])
+@pytest.mark.parametrize("per_view_maps", [False, True])
+def test_compaction_changes_nothing(softness, per_view_maps):
+    """The march drops the rays whose result is final from its working set; a fetch that
+    cannot be subset (a plain callable) marches every ray to the end: both give exactly the
+    same visibility."""
+    g = torch.Generator().manual_seed(5)
+    m = 3 if per_view_maps else 1
+    tex = torch.cat([smooth_map(32, seed=s) for s in range(m)])
+    counts = [900, 0, 700] if per_view_maps else [1600]
+    n = sum(counts)
+    uv = torch.rand(n, 2, generator=g, dtype=F64)
+    uv[:200] = uv[:200] * 0.05 + 0.95  # near a corner: those rays leave the square early
+    az = torch.rand(n, generator=g, dtype=F64) * 2 * math.pi
+    el = torch.rand(n, generator=g, dtype=F64) * 1.4 - 0.1  # from just below the horizon to near the top
+    lt = torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], 1)
+    sampler = PointSampler(prepare(tex), counts)
+    h0 = ROUGH * sampler(uv)[:, 0]
+    subsets = []
+
+    class Counting(PointSampler):
+        def subset(self, idx):
+            subsets.append(idx.numel())
+            return super().subset(idx)
+
+    a = shadow_factor(uv, h0, lt, Counting(prepare(tex), counts), ROUGH, layers=32, softness=softness)
+    b = shadow_factor(uv, h0, lt, lambda p: sampler(p), ROUGH, layers=32, softness=softness)
+    assert subsets and subsets[-1] < n / 2  # the working set did shrink
+    assert torch.equal(a, b)
+    assert 0.05 < float((a < 1).to(F64).mean()) < 0.95  # shadows and light, not a trivial case

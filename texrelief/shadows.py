@@ -32,8 +32,8 @@ ray (exact for a directional light, an approximation for a nearby point
 light); the march sees only the height map, so on displaced geometry it
 shadows against the bilinear height field, not the triangle mesh (pass the
 height field's height at the point, not the mesh's, or the linearisation gap
-shows as acne); the ray wraps round the borders like the texture (repeat), so
-the relief beyond the square casts shadows into it; a feature thinner than a
+shows as acne); past the square's border nothing casts a shadow (the ray does
+not wrap round, although the maps do); a feature thinner than a
 ray step can be missed (layers is the quality knob, as for the parallax
 march).
 """
@@ -44,11 +44,18 @@ from typing import Callable
 import torch
 
 from ._checks import TexreliefError
-from .shading import stack_last
+from ._compile import maybe_compiled
+from .parallax import _write_back
+from .shading import normalize3, stack_last, take_rows
 
 __all__ = ["shadow_factor", "tangent_light"]
 
 HeightFetch = Callable[[torch.Tensor], torch.Tensor]
+
+#: the march looks at its working set every this many samples and drops the rays whose result is
+#: final once they are at least this fraction of it (see :func:`shadow_factor`)
+_COMPACT_EVERY = 4
+_COMPACT_FRACTION = 0.5
 
 #: a sample counts as under the surface beyond this many ulps (of the dtype) of the height scale, so
 #: that a ray starting exactly on the surface (H0 = s h(uv)) is not shadowed by rounding
@@ -78,7 +85,7 @@ def tangent_light(kind: str, vector: torch.Tensor, position: torch.Tensor) -> to
         d = (-vec).expand_as(position)
     else:
         raise TexreliefError(f"tangent_light(): kind must be point or directional, got {kind!r}")
-    d = torch.nn.functional.normalize(d, dim=-1, eps=1e-20)
+    d = normalize3(d)
     return stack_last([d[..., 0], -d[..., 2], d[..., 1]])
 
 
@@ -130,7 +137,7 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
     dt, dev = uv.dtype, uv.device
     if n == 0:
         return uv.new_zeros(0)
-    lt = torch.nn.functional.normalize(light_t.to(dt), dim=-1, eps=1e-20)
+    lt = normalize3(light_t.to(dt))
     h0 = height_at_point.to(dt)
     lz = lt[:, 2]
     above = lz > 0
@@ -143,20 +150,79 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
     step_h = t_top * lz / nf                                              # ray height step per sample
     tol = _UNDER_ULPS * torch.finfo(dt).eps * scale
     inv_scale = 1.0 / scale if float(scale) > 0 else 0.0
-    worst = torch.zeros(n, dtype=dt, device=dev)                          # P, the weighted penetration
-    under = torch.zeros(n, dtype=torch.bool, device=dev)
+    hard = float(softness) < torch.finfo(dt).tiny  # 0, or so small that it is 0 in dt (worst / 0 gave NaN)
     kmax = int(count[above].max()) if bool(above.any()) else 0
+    # The rays still marching: those whose result is final (past their last sample, past the far
+    # side of the square, below the horizon, or -- hard shadows -- already under the surface) leave
+    # the working set now and then (exact: the per-ray values do not depend on the set). Only for
+    # fetches that can be subset, without autograd.
+    compact = hasattr(height_fetch, "subset") and not (torch.is_grad_enabled() and any(
+        getattr(x, "requires_grad", False) for x in (uv, height_at_point, light_t, scale, height_fetch)))
+    idx = None  # rows of the working set (None: all)
+    full = None  # (the full-size worst and under, once the working set has shrunk)
+    # per ray: uv, uv step, H0, height step, sample count, 1 / count, light above (0 / 1), then the
+    # weighted penetration P so far and whether a sample was under the surface (0 / 1)
+    w = [uv, step_uv, h0, step_h, nf, nf.reciprocal(), above.to(dt), torch.zeros_like(h0), torch.zeros_like(h0)]
+    fetch = height_fetch
+    at_offset = getattr(height_fetch, "at_offset", None)
     for k in range(1, kmax + 1):
-        uv_k = uv + k * step_uv
-        # the surface is the unit square: past its border nothing casts a shadow (no wrap round)
-        live = above & (k <= count) & ((uv_k >= 0) & (uv_k <= 1)).all(-1)
-        pen = scale * height_fetch(uv_k)[:, 0] - (h0 + k * step_h)
-        hit = live & (pen > tol)
-        under = under | hit
-        weighted = pen * inv_scale * (1 - k / nf)
-        worst = torch.where(hit, torch.maximum(worst, weighted), worst)
-    if float(softness) < torch.finfo(dt).tiny:  # 0, or so small that it is 0 in dt (worst / 0 gave NaN): hard
+        k_t = torch.full((), float(k), dtype=dt, device=dev)  # (a 0-d tensor: compiled code would specialise on k)
+        w_uv, w_step_uv = w[0], w[1]
+        surf = at_offset(w_uv, k_t, w_step_uv) if at_offset is not None else fetch(w_uv + k_t * w_step_uv)
+        w[7], w[8] = _shadow_sample(surf, *w, k_t, scale, tol, inv_scale)
+        if not compact or k % _COMPACT_EVERY or k == kmax:
+            continue
+        done = _finished(*w[:2], w[4], w[6], w[8], k_t, hard)
+        left = (done == 0).nonzero()[:, 0]
+        if left.numel() > (1 - _COMPACT_FRACTION) * done.numel():
+            continue
+        full = _write_back(idx, full, (w[7], w[8]))
+        if left.numel() == 0:
+            w = None
+            break
+        idx = left if idx is None else idx.index_select(0, left)
+        w = [take_rows(x, left) for x in w]
+        fetch = height_fetch.subset(idx)
+        at_offset = getattr(fetch, "at_offset", None)
+    if w is not None:
+        full = _write_back(idx, full, (w[7], w[8]))
+    worst, under = full if full is not None else (torch.zeros_like(h0), torch.zeros_like(h0))
+    under = under > 0
+    if hard:
         vis = (~under).to(dt)
     else:
         vis = (1 - worst / float(softness)).clamp(0, 1)
     return torch.where(above, vis, torch.zeros_like(vis))
+
+
+@maybe_compiled
+def _shadow_sample(surf, uv, step_uv, h0, step_h, nf, inv_nf, above, worst, under, k, scale, tol: float,
+                   inv_scale: float):
+    """Sample ``k`` (a 0-d float) of the shadow march: the penetration of the rays (``surf (N, 1)``
+    the height map at ``uv + k step_uv``) and the new ``worst`` and ``under``. Flags are 0 / 1
+    floats (compiled, no bool is stored: Inductor's CPU bool stores are ~10x slower than eager's)."""
+    uv_k = uv + k * step_uv
+    u, v = uv_k[:, 0], uv_k[:, 1]
+    # the surface is the unit square: past its border nothing casts a shadow (no wrap round)
+    inside = (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
+    live = (above > 0) & (k <= nf) & inside
+    pen = scale * surf[:, 0] - (h0 + k * step_h)
+    hit = live & (pen > tol)
+    weighted = pen * inv_scale * (1 - inv_nf * k)
+    return torch.where(hit, torch.maximum(worst, weighted), worst), torch.maximum(under, hit.to(under.dtype))
+
+
+@maybe_compiled
+def _finished(uv, step_uv, nf, above, under, k, hard: bool):
+    """1 (a float) for the rays whose result can no longer change after sample ``k``: past
+    their last sample, below the horizon, past the far side of the square (``uv + k step``
+    moves monotonically, in floating point too: once past, it stays past), or (``hard``)
+    already under the surface."""
+    uv_k = uv + k * step_uv
+    s, x = step_uv, uv_k
+    gone = ((s[:, 0] > 0) & (x[:, 0] > 1)) | ((s[:, 0] < 0) & (x[:, 0] < 0)) | \
+        ((s[:, 1] > 0) & (x[:, 1] > 1)) | ((s[:, 1] < 0) & (x[:, 1] < 0))
+    done = (k >= nf) | (above == 0) | gone
+    if hard:
+        done = done | (under > 0)
+    return done.to(nf.dtype)
