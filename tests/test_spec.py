@@ -25,6 +25,18 @@ def test_default_spec_is_both_presets_orbit_views_random_lights():
     assert spec_from_dict({}) == s  # every key optional
 
 
+def test_spec_min_layers_reaches_the_rendered_scenes():
+    """``parallax.min_layers`` (the adaptive layer count) is kept by the spec, its JSON form and
+    the scenes the samples are rendered with; absent, the spec's JSON form has no such key."""
+    from texrelief.data import draw, make_scene
+    s = spec_from_dict({"parallax": {"mode": "occlusion", "layers": 24, "min_layers": 6}, "grid": 4})
+    assert (s.layers, s.min_layers) == (24, 6)
+    assert spec_from_dict(json.loads(json.dumps(spec_to_dict(s)))) == s
+    par = make_scene(s, draw(s, 0)).parallax
+    assert (par.mode, par.layers, par.min_layers) == ("occlusion", 24, 6)
+    assert "min_layers" not in spec_to_dict(default_spec())["parallax"] and default_spec().min_layers is None
+
+
 def test_spec_forms_numbers_ranges_and_choices():
     s = spec_from_dict({"height_scale": 0.15, "normal": ["map", "geometry"], "parallax": {"mode": ["none", "relief"]},
                         "light": {"color": [1, 0.5, 0.25]}, "image": {"sizes": [[32, 24], [16, 16]]}})
@@ -49,6 +61,8 @@ def test_spec_forms_numbers_ranges_and_choices():
     ({"materials": [{"folder": "nope"}]}, r"materials\[0\]\.folder: .*nope: no such folder"),
     ({"parallax": {"mode": ["none", "wobble"]}}, r"parallax\.mode\[1\]: expected one of none, offset"),
     ({"parallax": {"layers": 0}}, r"parallax\.layers: expected an integer in \[1, 4096\]"),
+    ({"parallax": {"layers": 16, "min_layers": 17}}, r"parallax\.min_layers: expected an integer in \[1, 16\]"),
+    ({"parallax": {"min_layers": 2.5}}, r"parallax\.min_layers: expected an integer"),
     ({"phong": {"ka": -1}}, r"phong\.ka: expected a value in \[0"),
     ({"height_scale": [0.1, "x"]}, r"height_scale\[1\]: expected a number, got str"),
     ({"image": {"sizes": [[32, 24]], "width": 8}}, r"image\.sizes: give either"),

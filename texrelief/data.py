@@ -140,7 +140,8 @@ def make_scene(spec: Spec, p: SampleParams, device=None, dtype=torch.float32) ->
     """The :class:`Scene` of sample ``p``."""
     return Scene(material=load_material(spec.materials[p.material], device, dtype), grid=spec.grid,
                  height_scale=p.height_scale, normal=p.normal, ao=spec.ao,
-                 parallax=Parallax(mode=p.parallax, layers=spec.layers, discard=spec.discard),
+                 parallax=Parallax(mode=p.parallax, layers=spec.layers, discard=spec.discard,
+                                   min_layers=spec.min_layers),
                  lights=(Light(position=p.light_position, color=p.light_color),), phong=spec.phong,
                  background=spec.background)
 
@@ -189,7 +190,8 @@ def _sample(spec, p: SampleParams, scene, cam, res, b, k, e) -> dict:
     mat = spec.materials[p.material]
     params = {"key": sample_key(p.index), "index": p.index, "seed": spec.seed, "material": mat["name"],
               "normal": p.normal, "height_scale": p.height_scale,
-              "parallax": {"mode": p.parallax, "layers": spec.layers, "discard": spec.discard},
+              "parallax": {"mode": p.parallax, "layers": spec.layers, "discard": spec.discard,
+                           **({} if spec.min_layers is None else {"min_layers": spec.min_layers})},
               "image": {"width": p.width, "height": p.height},
               "camera": {"azimuth": p.azimuth, "elevation": p.elevation, "distance": p.distance, "fov_y": p.fov_y,
                          "target": list(p.target), "eye": cam.eye[0].tolist(), "up": cam.up[0].tolist()},

@@ -77,7 +77,8 @@ class Spec:
     Attributes:
         materials: material dicts (scene-file form with a ``name``; paths absolute), one drawn per sample.
         seed: the dataset seed; sample i depends on ``(seed, i)`` only.
-        grid, ao, phong, layers, discard, background: fixed, as in a scene file.
+        grid, ao, phong, layers, min_layers, discard, background: fixed, as in a scene file
+            (``min_layers`` None: every pixel marches ``layers``).
         height_scale: range of the world height of h = 1.
         normal: shading normal modes to choose from.
         parallax: parallax modes to choose from.
@@ -93,6 +94,7 @@ class Spec:
     ao: bool = True
     parallax: tuple = ("none",)
     layers: int = 32
+    min_layers: int | None = None
     discard: bool = True
     camera: CameraRanges = field(default_factory=CameraRanges)
     light: LightRanges = field(default_factory=LightRanges)
@@ -136,11 +138,11 @@ def spec_from_dict(d: Any, base_dir=None) -> Spec:
     if not isinstance(mats, list) or not mats:
         raise SceneError(f"materials: expected a non-empty list of materials, got {mats!r}")
     materials = tuple(m for i, x in enumerate(mats) for m in _materials(x, f"materials[{i}]", base_dir))
-    p = check_keys(d.get("parallax", {}), "parallax", ("mode", "layers", "discard"))
+    p = check_keys(d.get("parallax", {}), "parallax", ("mode", "layers", "discard", "min_layers"))
     im = check_keys(d.get("image", {}), "image", ("width", "height", "sizes", "background"))
     # the fixed settings are those of a scene file: let the scene reader check them
     fixed = {k: d[k] for k in ("grid", "ao", "phong") if k in d}
-    fixed["parallax"] = {k: p[k] for k in ("layers", "discard") if k in p}
+    fixed["parallax"] = {k: p[k] for k in ("layers", "discard", "min_layers") if k in p}
     fixed["image"] = {k: im[k] for k in ("background",) if k in im}
     base, _ = scene_from_dict(fixed, material=Material.neutral())
     if "sizes" in im:
@@ -168,7 +170,8 @@ def spec_from_dict(d: Any, base_dir=None) -> Spec:
                 height_scale=_span(d.get("height_scale", D.height_scale), "height_scale", 0),
                 normal=_choices(d.get("normal", list(D.normal)), "normal", NORMAL_MODES), ao=base.ao,
                 parallax=_choices(p.get("mode", list(D.parallax)), "parallax.mode", PARALLAX_MODES),
-                layers=base.parallax.layers, discard=base.parallax.discard, camera=camera, light=light,
+                layers=base.parallax.layers, min_layers=base.parallax.min_layers, discard=base.parallax.discard,
+                camera=camera, light=light,
                 phong=base.phong, sizes=sizes, background=base.background)
 
 
@@ -177,7 +180,8 @@ def spec_to_dict(spec: Spec) -> dict:
     c, lt, ph = spec.camera, spec.light, spec.phong
     return {"seed": spec.seed, "materials": [dict(m) for m in spec.materials], "grid": spec.grid,
             "height_scale": list(spec.height_scale), "normal": list(spec.normal), "ao": spec.ao,
-            "parallax": {"mode": list(spec.parallax), "layers": spec.layers, "discard": spec.discard},
+            "parallax": {"mode": list(spec.parallax), "layers": spec.layers, "discard": spec.discard,
+                         **({} if spec.min_layers is None else {"min_layers": spec.min_layers})},
             "camera": {"azimuth": list(c.azimuth), "elevation": list(c.elevation), "distance": list(c.distance),
                        "fov_y": list(c.fov_y), "jitter": c.jitter},
             "light": {"azimuth": list(lt.azimuth), "elevation": list(lt.elevation), "distance": list(lt.distance),
