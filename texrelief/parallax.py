@@ -226,5 +226,7 @@ def parallax_uv(mode: str, uv, v_t, height: HeightFetch, scale: float, layers: i
 
 
 def inside_unit_square(uv: torch.Tensor) -> torch.Tensor:
-    """``(...)`` bool: ``uv'`` lies in [0, 1]^2 (kept by ``discard``)."""
-    return ((uv >= 0) & (uv <= 1)).all(-1)
+    """``(...)`` bool: ``uv'`` lies in [0, 1]^2 (kept by ``discard``). Column by column: ``all(-1)``
+    over a planar ``(N, 2)`` is a strided reduction, ~1.6x slower."""
+    u, v = uv[..., 0], uv[..., 1]
+    return (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
