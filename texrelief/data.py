@@ -38,7 +38,7 @@ from ._checks import TexreliefError, check_int
 from .cameras import Cameras
 from .materials import Material
 from .render import render
-from .scene import Light, Parallax, Scene, material_from_dict, scene_to_dict
+from .scene import Light, Parallax, Scene, material_from_dict, parallax_to_dict, scene_to_dict
 # the spec lives in texrelief.spec; its names stay importable from here
 from .spec import (DEFAULT_SPEC, MAP_EXTENSIONS, MAP_KEYS, MAP_WORDS, MATERIAL_KEYS, SPEC_KEYS,  # noqa: F401
                    CameraRanges, LightRanges, Spec, as_spec, default_spec, load_spec, read_json, spec_from_dict,
@@ -190,8 +190,7 @@ def _sample(spec, p: SampleParams, scene, cam, res, b, k, e) -> dict:
     mat = spec.materials[p.material]
     params = {"key": sample_key(p.index), "index": p.index, "seed": spec.seed, "material": mat["name"],
               "normal": p.normal, "height_scale": p.height_scale,
-              "parallax": {"mode": p.parallax, "layers": spec.layers, "discard": spec.discard,
-                           **({} if spec.min_layers is None else {"min_layers": spec.min_layers})},
+              "parallax": parallax_to_dict(scene.parallax),
               "image": {"width": p.width, "height": p.height},
               "camera": {"azimuth": p.azimuth, "elevation": p.elevation, "distance": p.distance, "fov_y": p.fov_y,
                          "target": list(p.target), "eye": cam.eye[0].tolist(), "up": cam.up[0].tolist()},

@@ -332,6 +332,12 @@ def material_from_dict(m: Any, base_dir, device=None, dtype=torch.float32, heigh
     return Material.load(**paths, flip_green=flip, device=device, dtype=dtype)
 
 
+def parallax_to_dict(p: Parallax) -> dict:
+    """The scene-file form of ``p`` (``min_layers`` only when set)."""
+    return {"mode": p.mode, "layers": p.layers, "discard": p.discard,
+            **({} if p.min_layers is None else {"min_layers": p.min_layers})}
+
+
 def scene_to_dict(scene: Scene, cameras: Cameras, material: dict | None = None) -> dict:
     """A scene-file dict that re-renders ``scene`` with ``cameras`` (``material`` as given)."""
     d: dict = {}
@@ -339,10 +345,7 @@ def scene_to_dict(scene: Scene, cameras: Cameras, material: dict | None = None) 
         d["material"] = material
     d.update({"grid": scene.grid, "height_scale": float(scene.height_scale), "displace": scene.displaced,
               "normal": scene.normal, "ao": scene.ao,
-              "parallax": {"mode": scene.parallax.mode, "layers": scene.parallax.layers,
-                           "discard": scene.parallax.discard,
-                           **({} if scene.parallax.min_layers is None else
-                              {"min_layers": scene.parallax.min_layers})}})
+              "parallax": parallax_to_dict(scene.parallax)})
     if len(scene.lights) == 1 and scene.lights[0].type == "point":
         d["light"] = {"position": [float(x) for x in scene.lights[0].position],
                       "color": [float(x) for x in scene.lights[0].color]}
