@@ -387,7 +387,9 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = No
     hw = h * w
     dest = dest or {}
     images = {}
-    flat_at = {}  # channels -> positions of every channel of every drawn pixel in a (B, C, H, W) image
+    # channels C -> flat position of channel 0 of each drawn pixel in a (B, C, H, W) image,
+    # (v C) HW + p = index + (C - 1) HW v; channel k is the same positions in the image offset by k HW
+    first_at = {1: index}
     for name, v in vals.items():
         img = dest.get(name)
         if img is None:
@@ -396,16 +398,15 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = No
         if name == "rgb":
             planes = img.view(b, nc, hw)
             for k in range(nc):
-                planes[:, k] = scene.background[k]
+                planes[:, k].fill_(scene.background[k])  # (fill_: an assigned float is a broadcast copy, 2x slower)
         else:
             img.zero_()
-        at = flat_at.get(nc)
-        if at is None:  # pixel p of view v, channel k: (v C + k) HW + p = index + (C - 1) HW v + k HW
-            at = index if nc == 1 else \
-                ((index + view * ((nc - 1) * hw))[None] + torch.arange(0, nc * hw, hw, device=dev)[:, None]).view(-1)
-            flat_at[nc] = at
-        # one copy per image, channel-major: the planar (N, C) results are (C, N) in memory
-        img.view(-1).index_copy_(0, at, v.t().reshape(-1))
+        at = first_at.get(nc)
+        if at is None:
+            at = first_at[nc] = torch.add(index, view, alpha=(nc - 1) * hw)
+        flat, planar = img.view(-1), v.t()  # the planar (N, C) results are (C, N) in memory
+        for k in range(nc):  # one copy per channel, with one index for all (not an index per channel)
+            flat[k * hw:].index_copy_(0, at, planar[k])
         images[name] = img
     mask = dest.get("mask")
     mask = torch.zeros(b, h, w, dtype=torch.bool, device=dev) if mask is None else mask.fill_(False)
