@@ -85,14 +85,17 @@ def gl_extra(r):
 
 @pytest.mark.parametrize("compile_", [False, True] if os.environ.get("TEXRELIEF_BENCH_COMPILE") == "1" else [False],
                          ids=lambda c: "compiled" if c else "eager")
-def test_texrelief_default_scene(benchmark, one_thread, stones, compile_):
+@pytest.mark.parametrize("buffers", ["all-buffers", "image-only"])
+def test_texrelief_default_scene(benchmark, one_thread, stones, compile_, buffers):
     """texrelief.render of the default scene, 16 views at 256x256, one thread (eager, and compiled
-    with ``TEXRELIEF_BENCH_COMPILE=1``)."""
+    with ``TEXRELIEF_BENCH_COMPILE=1``): every buffer, or the image alone (``outputs=()``, as
+    OpenGL's ``draw-only``)."""
     benchmark.group = "peers-default-256"
     scene, cams = Scene(material=stones), orbit()
+    outputs = () if buffers == "image-only" else None
     log = []
-    run_views(benchmark, cpu_timed(lambda: render(scene, cams, compile=compile_), log), VIEWS, one_thread,
-              rounds=3, renderer="texrelief", size=SIZE, compile=compile_)
+    run_views(benchmark, cpu_timed(lambda: render(scene, cams, compile=compile_, outputs=outputs), log), VIEWS,
+              one_thread, rounds=3, renderer="texrelief", size=SIZE, compile=compile_, buffers=buffers)
     record_cpu(benchmark, log)
 
 

@@ -41,6 +41,17 @@ def test_default_scene(benchmark, threads, stones, views, compile_):
 
 
 @pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
+def test_default_scene_image_only(benchmark, threads, stones, compile_):
+    """The default scene, 16 views, returning the image alone (``outputs=()``: no label buffers
+    written, as an OpenGL program that only draws)."""
+    benchmark.group = "default-256"
+    scene = Scene(material=stones)
+    cams = orbit(16)
+    run_views(benchmark, lambda: render(scene, cams, compile=compile_, outputs=()), 16, threads, compile=compile_,
+              outputs="image")
+
+
+@pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
 @pytest.mark.parametrize("mode", ["none", "offset", "occlusion", "occlusion-adaptive", "relief"])
 def test_parallax(benchmark, threads, bricks, mode, compile_):
     """Flat bricks, 16 views at 256x256: each parallax mode (32 layers) against none.

@@ -277,3 +277,50 @@ def test_dtype_and_device_follow_the_scene(device):
         assert t.dtype == torch.float32 and t.device.type == device.type, f
     assert res.mask.dtype == torch.bool
     assert res.rgb.shape == (2, 3, 10, 12) and res.uv.shape == (2, 2, 10, 12) and res.depth.shape == (2, 10, 12)
+
+
+FIELDS = ("depth", "position", "normal", "uv", "albedo", "ao", "coverage")
+
+
+@pytest.mark.parametrize("samples", [1, 4])
+@pytest.mark.parametrize("batch_size", [None, 1])
+@pytest.mark.parametrize("outputs", [(), ("depth", "uv"), ("normal", "coverage", "ao"), FIELDS])
+def test_outputs_returns_exactly_the_buffers_asked_for(outputs, batch_size, samples, device):
+    """Each buffer asked for equals the full render's, bit for bit (parallax discard, chunks of one
+    view and 4 samples per pixel included); the others are None."""
+    mat = Material.preset("bricks", size=32, device=device)
+    scene = Scene(material=mat, grid=6, displace=False, parallax=Parallax(mode="occlusion", layers=8),
+                  samples=samples)
+    cams = Cameras.orbit(3, elevation=25.0, width=20, height=16, device=device)
+    full = render(scene, cams, batch_size=batch_size)
+    part = render(scene, cams, batch_size=batch_size, outputs=outputs)
+    assert (~full.mask).any() and full.mask.any()
+    assert torch.equal(part.rgb, full.rgb) and torch.equal(part.mask, full.mask)
+    for f in FIELDS:
+        if f in outputs:
+            assert torch.equal(getattr(part, f), getattr(full, f)), f
+        else:
+            assert getattr(part, f) is None, f
+    npz = part.numpy_buffers()
+    assert set(npz) == {"rgb", "mask"} | ({"depth", "normal", "uv", "position"} & set(outputs))
+
+
+def test_outputs_bad_names_are_errors():
+    from texrelief import TexreliefError
+    scene = Scene(material=Material.neutral(), grid=2)
+    cams = Cameras.orbit(1, width=4, height=4)
+    with pytest.raises(TexreliefError, match="unknown output 'colour' in outputs"):
+        render(scene, cams, outputs=("depth", "colour"))
+    with pytest.raises(TexreliefError, match="outputs must be a list"):
+        render(scene, cams, outputs=3)
+    assert render(scene, cams, outputs="depth").uv is None  # one name as a string
+
+
+def test_outputs_lower_the_memory_estimate():
+    from texrelief.render import estimate_memory
+    scene = Scene(material=Material.neutral(), grid=2)
+    cams = Cameras.orbit(2, width=10, height=10)
+    full = estimate_memory(scene, cams, 2)["outputs"]
+    assert full == 2 * 100 * (17 * 4 + 1)  # 17 float32 channels and the mask byte
+    assert estimate_memory(scene, cams, 2, outputs=())["outputs"] == 2 * 100 * (3 * 4 + 1)
+    assert estimate_memory(scene, cams, 2, outputs=("uv", "depth"))["outputs"] == 2 * 100 * (6 * 4 + 1)

@@ -14,6 +14,7 @@ import time
 
 CASES = {
     "default": "stones, 100x100 displaced grid, normal map, AO, Phong; 16 views at 256x256",
+    "image": "the default case returning the image alone (outputs=(), no label buffers)",
     "pom": "bricks, flat, occlusion parallax, 32 layers; 16 views at 256x256",
     "grid1000": "stones, 1000x1000 displaced grid; 4 views at 512x512",
 }
@@ -34,7 +35,8 @@ def _case(name: str, device, quick: bool):
     from .materials import Material
     from .scene import Parallax, Scene
     size, views = (128, 4) if quick else (256, 16)
-    if name == "default":
+    kwargs = {"outputs": ()} if name == "image" else {}
+    if name in ("default", "image"):
         scene = Scene(material=Material.preset("stones", device=device))
     elif name == "pom":
         scene = Scene(material=Material.preset("bricks", device=device), displace=False,
@@ -43,7 +45,7 @@ def _case(name: str, device, quick: bool):
         scene = Scene(material=Material.preset("stones", device=device), grid=300 if quick else 1000)
         size, views = (256, 2) if quick else (512, 4)
     cams = Cameras.orbit(views, elevation=40.0, distance=3.2, azimuth0=20.0, width=size, height=size, device=device)
-    return scene, cams
+    return scene, cams, kwargs
 
 
 def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, cases=None, out=print) -> dict:
@@ -63,13 +65,13 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
         f"commit {_commit()}, {'compiled' if compile else 'eager'}{', quick' if quick else ''}")
     results = {}
     for case in cases or list(CASES):
-        scene, cams = _case(case, device, quick)
-        render(scene, cams, compile=compile)  # warm-up (and compilation)
+        scene, cams, kwargs = _case(case, device, quick)
+        render(scene, cams, compile=compile, **kwargs)  # warm-up (and compilation)
         sync()
         times = []
         for _ in range(rounds):
             t0 = time.perf_counter()
-            render(scene, cams, compile=compile)
+            render(scene, cams, compile=compile, **kwargs)
             sync()
             times.append(time.perf_counter() - t0)
         med = statistics.median(times)

@@ -139,7 +139,7 @@ def _render(args) -> int:
 
     from ._checks import TexreliefError
     from .output import atomic_dir, contact_sheet, write_png, write_result
-    from .render import render
+    from .render import NPZ_OUTPUTS, render
     from .scene import load_scene, scene_from_dict
 
     if args.batch is not None and args.batch < 1:
@@ -164,12 +164,12 @@ def _render(args) -> int:
     if args.compile:  # compile on two views, then on up to 16 (torch.compile specialises sizes of 1 and
         t0 = time.perf_counter()  # sizes that happen to be equal; more views reach more code paths, each
         for k in sorted({2, min(len(cams), 16)}):  # compiled on first use), so the line below times the rendering
-            render(scene, cams[:k], batch_size=args.batch, max_memory=budget, compile=True)
+            render(scene, cams[:k], batch_size=args.batch, max_memory=budget, compile=True, outputs=NPZ_OUTPUTS)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = render(scene, cams, batch_size=args.batch, max_memory=budget, compile=args.compile)
+    res = render(scene, cams, batch_size=args.batch, max_memory=budget, compile=args.compile, outputs=NPZ_OUTPUTS)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     dt = time.perf_counter() - t0

@@ -178,12 +178,16 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
         group = params[i:j]
         scene = make_scene(spec, group[0], device)
         cams = make_cameras(group, device)
-        res = render(scene, cams, batch_size=batch_size)
+        res = render(scene, cams, batch_size=batch_size, outputs=SAMPLE_OUTPUTS)
         ks, es = cams.intrinsics(), cams.extrinsics()
         for b, p in enumerate(group):
             out.append(_sample(spec, p, scene, cams[b], res, b, ks[b], es[b]))
         i = j
     return out
+
+
+#: the buffers besides rgb and mask that a sample holds (see :func:`_sample`)
+SAMPLE_OUTPUTS = ("depth", "normal", "uv", "position")
 
 
 def _sample(spec, p: SampleParams, scene, cam, res, b, k, e) -> dict:

@@ -29,8 +29,8 @@ ANISOTROPY = 8
 #: in cache, peak memory under 2x the returned buffers); on CUDA :data:`PIXELS_PER_CHUNK_CUDA`
 PIXELS_PER_CHUNK = 1 << 18
 PIXELS_PER_CHUNK_CUDA = 1 << 22
-#: bytes per pixel of the returned buffers (rgb, position, normal, albedo 3 each, uv 2, depth, ao,
-#: coverage 1 each, as floats, plus the mask byte)
+#: floats per pixel of all the returned buffers (rgb, position, normal, albedo 3 each, uv 2, depth,
+#: ao, coverage 1 each), besides the mask byte
 _OUT_FLOATS = 17
 #: working bytes per pixel of a chunk in flight, per byte of the dtype (z-buffer, the drawn pixels'
 #: surface and shading temporaries; measured peak over several scenes, rounded up)
@@ -54,9 +54,10 @@ def available_memory(device) -> int:
     return 8 << 30
 
 
-def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32) -> dict:
-    """Bytes a render needs: ``outputs`` (all views), ``maps_and_grid``, ``chunk`` (one chunk in
-    flight) and their ``total``."""
+def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32, outputs=None) -> dict:
+    """Bytes a render needs: ``outputs`` (all views; of the buffers named in ``outputs``, as
+    :func:`render` takes it), ``maps_and_grid``, ``chunk`` (one chunk in flight) and their ``total``."""
+    floats = sum(max(_FIELDS[f], 1) for f in _outputs(outputs) if f != "mask")
     fb = torch.finfo(dtype).bits // 8
     hw = cameras.width * cameras.height
     b = len(cameras)
@@ -65,15 +66,15 @@ def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch
     lattice = (scene.grid + 1) ** 2 * fb * (mat.batch_size if scene.displaced else 1)
     if scene.normal == "geometry" and scene.displaced:
         lattice *= 4
-    outputs = b * hw * (_OUT_FLOATS * fb + 1)
+    out_bytes = b * hw * (floats * fb + 1)
     samples = scene.samples
-    chunk = min(batch_size, b) * hw * fb * (_WORK_FLOATS + (2 * _OUT_FLOATS if samples > 1 else 0)) + _FIXED_BYTES
-    return {"outputs": outputs, "maps_and_grid": maps + lattice, "chunk": chunk,
-            "total": outputs + maps + lattice + chunk}
+    chunk = min(batch_size, b) * hw * fb * (_WORK_FLOATS + (2 * floats if samples > 1 else 0)) + _FIXED_BYTES
+    return {"outputs": out_bytes, "maps_and_grid": maps + lattice, "chunk": chunk,
+            "total": out_bytes + maps + lattice + chunk}
 
 
 def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=torch.float32,
-               batch_size: int | None = None) -> int:
+               batch_size: int | None = None, outputs=None) -> int:
     """Views per chunk that keep :func:`estimate_memory` under ``max_memory`` bytes.
 
     Raises :class:`~texrelief.TexreliefError` saying what to lower when even one view
@@ -84,22 +85,24 @@ def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=tor
     bs = min(batch_size or max(1, per_chunk // hw), len(cameras))
     if max_memory is None:
         return bs
-    while bs > 1 and estimate_memory(scene, cameras, bs, dtype)["total"] > max_memory:
+    while bs > 1 and estimate_memory(scene, cameras, bs, dtype, outputs)["total"] > max_memory:
         bs //= 2
-    est = estimate_memory(scene, cameras, bs, dtype)
+    est = estimate_memory(scene, cameras, bs, dtype, outputs)
     if est["total"] > max_memory:
         gib = 1 << 30
         raise TexreliefError(
             f"render(): needs about {est['total'] / gib:.2f} GiB (buffers returned {est['outputs'] / gib:.2f} GiB, "
             f"maps and grid {est['maps_and_grid'] / gib:.2f} GiB, one view in flight {est['chunk'] / gib:.2f} GiB) "
             f"but max_memory is {max_memory / gib:.2f} GiB: lower the number of views per call, the image size, "
-            "image.samples or the grid, or raise --max-memory")
+            "image.samples or the grid, return fewer buffers (outputs=), or raise --max-memory")
     return bs
 
 
 @dataclass(frozen=True)
 class RenderResult:
     """The outputs of :func:`render` for B views (SCENE.md, "Buffers").
+
+    ``rgb`` and ``mask`` are always there; a buffer left out of ``render(..., outputs=)`` is None.
 
     Attributes:
         rgb: ``(B, 3, H, W)`` shaded colour in [0, 1]; the background where not drawn.
@@ -119,12 +122,12 @@ class RenderResult:
 
     rgb: torch.Tensor
     mask: torch.Tensor
-    depth: torch.Tensor
-    position: torch.Tensor
-    normal: torch.Tensor
-    uv: torch.Tensor
-    albedo: torch.Tensor
-    ao: torch.Tensor
+    depth: torch.Tensor | None = None
+    position: torch.Tensor | None = None
+    normal: torch.Tensor | None = None
+    uv: torch.Tensor | None = None
+    albedo: torch.Tensor | None = None
+    ao: torch.Tensor | None = None
     gbuffer: GBuffer | None = None
     coverage: torch.Tensor | None = None
 
@@ -132,13 +135,19 @@ class RenderResult:
         return self.rgb.shape[0]
 
     def numpy_buffers(self) -> dict:
-        """The page's ``buffers.npz`` arrays: float32, channels-last ``(B, H, W, C)``."""
+        """The page's ``buffers.npz`` arrays: float32, channels-last ``(B, H, W, C)`` (those of
+        them that were rendered)."""
         def hwc(t):
             return t.permute(0, 2, 3, 1).detach().to("cpu", torch.float32).numpy()
+
+        def flat(t):
+            return t.detach().to("cpu", torch.float32).numpy()
         mask = self.coverage if self.coverage is not None else self.mask
-        return {"rgb": hwc(self.rgb), "mask": mask.detach().to("cpu", torch.float32).numpy(),
-                "depth": self.depth.detach().to("cpu", torch.float32).numpy(), "normal": hwc(self.normal),
-                "uv": hwc(self.uv), "position": hwc(self.position)}
+        out = {"rgb": hwc(self.rgb), "mask": flat(mask)}
+        for name, conv in (("depth", flat), ("normal", hwc), ("uv", hwc), ("position", hwc)):
+            if getattr(self, name) is not None:
+                out[name] = conv(getattr(self, name))
+        return out
 
 
 @contextlib.contextmanager
@@ -192,7 +201,7 @@ def _take(pm, sl: slice):
 
 def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: int | None = None,
            keep_gbuffer: bool = False, progress=None, compile: bool = False,
-           max_memory: int | None = None) -> RenderResult:
+           max_memory: int | None = None, outputs=None) -> RenderResult:
     """Render every camera of ``cameras`` of ``scene``.
 
     Args:
@@ -207,6 +216,10 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
             the first call compiles for tens of seconds).
         max_memory: memory budget in bytes: views are split into smaller chunks to stay under it,
             or a :class:`~texrelief.TexreliefError` says what to lower (see :func:`estimate_memory`).
+        outputs: the buffers to return besides ``rgb`` and ``mask`` (names of
+            :class:`RenderResult` fields: ``depth``, ``position``, ``normal``, ``uv``, ``albedo``,
+            ``ao``, ``coverage``); default all. The others are None, neither written nor held in
+            memory (the image alone: ``outputs=()``).
 
     Returns:
         A :class:`RenderResult` on the scene's device and dtype.
@@ -232,20 +245,21 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     cameras = cameras.to(device=device, dtype=dtype)
     if batch_size is not None and batch_size < 1:
         raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
-    batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size)
+    fields = _outputs(outputs)
+    batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields)
     with _flush_denormals(), compiling(compile):
         prep = _Prepared(scene, device, dtype)
         if batch_size >= b:
-            return _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer)
+            return _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer, fields)
         # the whole result, allocated once; each chunk of views is assembled straight into its slice
-        out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in _FIELDS}
+        out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
         gb = None
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
             dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
-            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, dest)
+            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest)
             if dest is None:
-                for f in _FIELDS:
+                for f in fields:
                     out[f][sl] = getattr(part, f)
             if keep_gbuffer:
                 if gb is None:
@@ -262,6 +276,29 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
 #: the image fields of a RenderResult and their channels (0: a (B, H, W) image)
 _FIELDS = {"rgb": 3, "mask": 0, "depth": 0, "position": 3, "normal": 3, "uv": 2, "albedo": 3, "ao": 0,
            "coverage": 0}
+
+
+#: the buffers besides rgb and mask that ``buffers.npz`` holds (:meth:`RenderResult.numpy_buffers`;
+#: coverage is its mask with several samples per pixel): ``render(..., outputs=NPZ_OUTPUTS)``
+NPZ_OUTPUTS = ("depth", "normal", "uv", "position", "coverage")
+
+
+def _outputs(outputs) -> tuple:
+    """The fields a render returns for ``render(..., outputs=)``: rgb, mask and those asked for,
+    in :data:`_FIELDS` order."""
+    if outputs is None:
+        return tuple(_FIELDS)
+    if isinstance(outputs, str):
+        outputs = [outputs]
+    try:
+        asked = set(outputs)
+    except TypeError:
+        raise TexreliefError(f"render(): outputs must be a list of buffer names, got {outputs!r}") from None
+    unknown = sorted(repr(f) for f in asked if f not in _FIELDS)
+    if unknown:
+        raise TexreliefError(f"render(): unknown output {unknown[0]} in outputs (expected some of "
+                             f"{', '.join(f for f in _FIELDS if f not in ('rgb', 'mask'))})")
+    return tuple(f for f in _FIELDS if f in asked or f in ("rgb", "mask"))
 
 
 def _new_image(name: str, b: int, h: int, w: int, dtype, device) -> torch.Tensor:
@@ -288,33 +325,34 @@ def sample_offsets(samples: int) -> list:
 
 
 def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool,
-                    dest: dict | None = None) -> RenderResult:
+                    fields: tuple, dest: dict | None = None) -> RenderResult:
     """One chunk of views, box-filtering ``scene.samples`` samples per pixel (one sample: the
-    images are written into ``dest`` when given)."""
+    images are written into ``dest`` when given); the buffers ``fields`` (see :func:`_outputs`)."""
     offs = sample_offsets(scene.samples)
     if len(offs) == 1:
-        return _render_chunk(scene, prep, cams, sl, keep_gbuffer, dest)
+        return _render_chunk(scene, prep, cams, sl, keep_gbuffer, fields, dest)
     acc = None
     gb = None
+    means = [f for f in ("depth", "ao", "position", "normal", "uv", "albedo") if f in fields]
     for k, (dx, dy) in enumerate(offs):
-        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, keep_gbuffer and k == 0)
+        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, keep_gbuffer and k == 0, fields)
         gb = r.gbuffer if k == 0 else gb
         m = r.mask.to(r.rgb.dtype)
-        cur = {"rgb": r.rgb, "cov": m, "depth": r.depth, "ao": r.ao,
-               **{f: getattr(r, f) for f in ("position", "normal", "uv", "albedo")}}  # zero where not drawn
+        cur = {"rgb": r.rgb, "cov": m, **{f: getattr(r, f) for f in means}}  # zero where not drawn
         acc = cur if acc is None else {k: acc[k] + v for k, v in cur.items()}
     n = float(len(offs))
     cov = acc["cov"]
     drawn = cov.clamp(min=1)
-    normal = acc["normal"] / drawn[:, None]
-    normal = torch.where(cov[:, None] > 0, normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-30), normal)
-    return RenderResult(rgb=acc["rgb"] / n, mask=cov > 0, depth=acc["depth"] / drawn,
-                        position=acc["position"] / drawn[:, None], normal=normal, uv=acc["uv"] / drawn[:, None],
-                        albedo=acc["albedo"] / drawn[:, None], ao=acc["ao"] / drawn, coverage=cov / n,
-                        gbuffer=gb)
+    out = {f: acc[f] / (drawn[:, None] if acc[f].dim() == 4 else drawn) for f in means}
+    if "normal" in out:
+        normal = out["normal"]
+        out["normal"] = torch.where(cov[:, None] > 0, normal / normal.norm(dim=1, keepdim=True).clamp(min=1e-30),
+                                    normal)
+    return RenderResult(rgb=acc["rgb"] / n, mask=cov > 0, coverage=cov / n if "coverage" in fields else None,
+                        gbuffer=gb, **out)
 
 
-def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool,
+def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool, fields: tuple,
                   dest: dict | None = None) -> RenderResult:
     hf = prep.hf
     if hf.y.shape[0] > 1:
@@ -324,7 +362,7 @@ def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_
     surf = grid_surface(hf, vn, cams, zbuf, derivatives=scene.filtering != "bilinear")
     out = shade(scene, prep, cams, surf, sl)
     gb = GBuffer.from_surface(surf) if keep_gbuffer else None
-    return _assemble(scene, surf, out, gb, dest)
+    return _assemble(scene, surf, out, gb, fields, dest)
 
 
 def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice) -> dict:
@@ -371,14 +409,16 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}
 
 
-def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = None) -> RenderResult:
-    """Scatter the drawn pixels' results into ``(B, C, H, W)`` images (background elsewhere),
-    into the tensors of ``dest`` when given."""
+def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(_FIELDS),
+              dest: dict | None = None) -> RenderResult:
+    """Scatter the drawn pixels' results into the ``(B, C, H, W)`` images ``fields`` (background
+    elsewhere), into the tensors of ``dest`` when given."""
     b, h, w = surf.shape
     index, view, depth, pos = surf.index, surf.view, surf.depth, surf.position
     keep = out["keep"]
     vals = {"rgb": out["rgb"], "position": pos, "normal": out["normal"], "uv": out["uv"], "albedo": out["albedo"],
             "depth": depth[:, None], "ao": out["ao"]}
+    vals = {k: v for k, v in vals.items() if k in fields}
     if keep is not None:
         kept = keep.nonzero()[:, 0]
         index, view = index.index_select(0, kept), view.index_select(0, kept)
@@ -411,6 +451,8 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, dest: dict | None = No
     mask = dest.get("mask")
     mask = torch.zeros(b, h, w, dtype=torch.bool, device=dev) if mask is None else mask.fill_(False)
     mask.view(-1).index_fill_(0, index, True)
-    cov = dest.get("coverage")
-    cov = mask.to(dt) if cov is None else cov.copy_(mask)
+    cov = None
+    if "coverage" in fields:
+        cov = dest.get("coverage")
+        cov = mask.to(dt) if cov is None else cov.copy_(mask)
     return RenderResult(mask=mask, coverage=cov, gbuffer=gb, **images)
