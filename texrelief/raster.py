@@ -390,7 +390,7 @@ def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: tor
         per = max(1, candidate_chunk // (bw * bh))
         for k0 in range(a, b, per):
             k1 = min(k0 + per, b)
-            pix, key = _dense_keys(rec[:, k0:k1], irec[:, k0:k1], bh, bw, h, w, zbuf.numel())
+            pix, key = _dense_keys(rec[:, k0:k1], irec[:, k0:k1], bh, bw, h, w, zbuf.numel())[:2]
             zbuf.scatter_reduce_(0, pix, key, reduce="amin")
 
 
@@ -416,7 +416,8 @@ def _dense_keys(rec, irec, bh: int, bw: int, h: int, w: int, size: int):
     where not covered: scattering every candidate is cheaper than compacting the covered ones).
 
     Candidates outside a triangle's box get NaN coordinates, so every comparison fails there.
-    Tensors are ``(..., K)``: the triangles innermost.
+    Tensors are ``(..., K)``: the triangles innermost. Also returns the per-triangle terms
+    ``a * px (4, bw, K)`` and ``b * py + c (4, bh, K)`` of the edge functions (see the code).
     """
     dev, dt = rec.device, rec.dtype
     dc = torch.arange(bw, device=dev)[:, None]
@@ -427,12 +428,15 @@ def _dense_keys(rec, irec, bh: int, bw: int, h: int, w: int, size: int):
     py = torch.where(dr < irec[_NR], py, nan)  # (bh, K)
     ax = rec[_A, None] * px  # (4, bw, K)
     byc = rec[_B, None] * py + rec[_C, None]  # (4, bh, K)
+    # a block past the box may run past the image: those candidates are EMPTY, any index will do
+    pix = (irec[_PIX] + (dr * w + dc.view(1, bw))[:, :, None]).clamp_(max=size - 1)
     e = byc[:, :, None] + ax[:, None]  # (4, bh, bw, K): _edge_values, separably
     gt = e > rec[_THR, None, None]
     inside = gt[0] & gt[1] & gt[2] & gt[3]  # (bh, bw, K)
-    # a block past the box may run past the image: those candidates are EMPTY, any index will do
-    pix = (irec[_PIX] + (dr * w + dc.view(1, bw))[:, :, None]).clamp_(max=size - 1)
-    return pix.view(-1), _keys(rec[_ADET] / e[3], irec[_TID], inside).view(-1)
+    # ax and byc are returned too: compiled, Inductor then stores them once and its loop over the
+    # candidates reads them, instead of recomputing the pixel centres for each candidate and edge
+    # (1.3x on these candidate tests, 0.5 ms per view of the default scene on one thread)
+    return pix.view(-1), _keys(rec[_ADET] / e[3], irec[_TID], inside).view(-1), ax, byc
 
 
 @maybe_compiled

@@ -29,9 +29,6 @@ ANISOTROPY = 8
 #: in cache, peak memory under 2x the returned buffers); on CUDA :data:`PIXELS_PER_CHUNK_CUDA`
 PIXELS_PER_CHUNK = 1 << 18
 PIXELS_PER_CHUNK_CUDA = 1 << 22
-#: floats per pixel of all the returned buffers (rgb, position, normal, albedo 3 each, uv 2, depth,
-#: ao, coverage 1 each), besides the mask byte
-_OUT_FLOATS = 17
 #: working bytes per pixel of a chunk in flight, per byte of the dtype (z-buffer, the drawn pixels'
 #: surface and shading temporaries; measured peak over several scenes, rounded up)
 _WORK_FLOATS = 32
