@@ -557,18 +557,30 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
     boxed = kept - ncross  # dense and large classes, then the near-plane crossings
     for p0 in range(0, boxed, triangles_per_block):
         part = order[p0:min(p0 + triangles_per_block, boxed)]
-        rec, irec = _setup_sorted(src, part, q, n, nrows, r0, h, w)
+        rec, irec = _setup_sorted(src, part, q, n, nrows, r0, h, w)[:2]
         _draw_classes(rec, irec, counts, p0, h, w, zbuf)
     if ncross:  # rare: their boxes come from the part in front of the near plane
         corners, view, tid = _sorted_corners(order[boxed:kept], q, n, nrows, r0)
         _rasterize_records(*(src[:_SETUP_ROWS].index_select(1, c) for c in corners), view, tid, h, w, zbuf)
 
 
+def floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
+    """``a // d`` of a non-negative int64 tensor by a positive int, ``a + d < 2**53``.
+
+    Compiled, through float64: Inductor's vectorised int64 division by a size it does not know
+    is a scalar loop (~40% of the triangle set-up); a float64 quotient, correctly rounded, stays
+    below the next integer when ``a + d < 2**53``, so its truncation is exact.
+    """
+    if torch.compiler.is_compiling():
+        return (a.to(torch.float64) / d).to(torch.int64)
+    return a // d
+
+
 def _quad_base(q, n: int, nrows: int):
     """View and lattice index of corner v00 in the block's ``(B, R+1, n+1)`` lattice of quads
     ``q = (view R + i) n + j``."""
-    vi = q // n
-    view = vi // nrows
+    vi = floordiv(q, n)
+    view = floordiv(vi, nrows)
     return view, (vi + view) * (n + 1) + (q - vi * n)
 
 
@@ -578,13 +590,13 @@ def _sorted_corners(order, q, n: int, nrows: int, r0: int):
     ``(B, 2, R, n)`` (``q`` None) or into ``(2, Q)`` over the kept quads ``q``."""
     if q is None:
         per_view = 2 * nrows * n
-        view = order // per_view
+        view = floordiv(order, per_view)
         rem = order - view * per_view
-        half = rem // (nrows * n)
+        half = floordiv(rem, nrows * n)
         qq = rem - half * (nrows * n) + view * (nrows * n)  # (view R + i) n + j
     else:
         nq = q.shape[0]
-        half = order // nq
+        half = floordiv(order, nq)
         qq = q.index_select(0, order - half * nq)
     view, base = _quad_base(qq, n, nrows)
     ij = qq - view * (nrows * n)  # i n + j within the block
@@ -595,9 +607,13 @@ def _sorted_corners(order, q, n: int, nrows: int, r0: int):
 @maybe_compiled
 def _setup_sorted(src, order, q, n: int, nrows: int, r0: int, h: int, w: int):
     """:func:`_setup` of the triangles ``order`` of a block (see :func:`_sorted_corners`), their
-    corners gathered from the block's vertex records ``src (9, V)`` (compiled, in the same pass)."""
+    corners gathered from the block's vertex records ``src (9, V)`` (compiled, in the same pass).
+
+    Also returns the corners' indices: compiled, Inductor then computes them once, instead of
+    once in each of its loops over the triangles (set-up 1.25x faster)."""
     corners, view, tid = _sorted_corners(order, q, n, nrows, r0)
-    return _setup.eager(*(src[:_SETUP_ROWS].index_select(1, c) for c in corners), view, tid, h, w)
+    rec, irec = _setup.eager(*(src[:_SETUP_ROWS].index_select(1, c) for c in corners), view, tid, h, w)
+    return (rec, irec) + corners
 
 
 @maybe_compiled
