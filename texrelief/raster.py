@@ -474,16 +474,18 @@ def _rasterize_large(rec, irec, h: int, w: int, zbuf: torch.Tensor, candidate_ch
         zbuf.scatter_reduce_(0, pix, key, reduce="amin")
 
 
-#: triangles set up at once by :func:`rasterize_grid` on a CPU, per thread (one thread: the
-#: temporaries stay in cache; more threads want more work per op); on CUDA ``1 << 20``
-TRIANGLES_PER_BLOCK = 1 << 16
+#: triangles set up at once by :func:`rasterize_grid` on a CPU, per thread (more threads want
+#: more work per op); on CUDA ``1 << 20``. A block's triangles are drawn class
+#: by class, one call each: 2**17 (4 views of the default scene in one block) against 2**16 made
+#: renders of the default scene 3% (eager) to 7% (compiled) faster; the 1000x1000 grid the same
+TRIANGLES_PER_BLOCK = 1 << 17
 
 
 def _triangles_per_block(device) -> int:
     if torch.device(device).type != "cpu":
         return 1 << 20
     threads = torch.get_num_threads()
-    return TRIANGLES_PER_BLOCK if threads <= 1 else TRIANGLES_PER_BLOCK * 2 * threads
+    return TRIANGLES_PER_BLOCK * max(1, threads)
 
 
 #: quad-views of the lattice projected at once on a CPU, per thread; on CUDA ``1 << 21``
