@@ -18,7 +18,7 @@ from ._compile import maybe_compiled
 from .cameras import NEAR, pixel_centre_ndc
 from .grid import Heightfield
 from .shading import normalize3, stack_last
-from .raster import EMPTY
+from .raster import EMPTY, floordiv
 
 
 @dataclass(frozen=True)
@@ -121,9 +121,6 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     # a 1-D nonzero of bytes (about half the cost of the 3-D nonzero of bools), then view, row, column
     index = (zbuf != EMPTY).view(torch.uint8).nonzero()[:, 0]
     view = index // (h * w)
-    r = index - view * (h * w)
-    c = r % w
-    r = r // w
     key = zbuf.index_select(0, index)
     counts = torch.bincount(view, minlength=b).tolist()
     cams = cams.to(dtype=dt)
@@ -135,7 +132,7 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     pv = per_pixel(per_view, counts).t()
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
-    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(r, c, key, view, pv, hf.y.reshape(-1), vn, hf.n,
+    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, key, view, pv, hf.y.reshape(-1), vn, hf.n,
                                                     hf.y.shape[0] > 1, h, w, float(dx), float(dy), derivatives)
     # A pixel whose ray lies in its triangle's plane (the eye exactly on the surface, the triangle seen
     # edge-on) has no intersection: the plane solve gives t = 0, the eye itself, where the rasterizer's
@@ -150,14 +147,17 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
 
 
 @maybe_compiled
-def _surface(r, c, key, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
+def _surface(index, key, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
              dx: float = 0.0, dy: float = 0.0, derivatives: bool = False):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring).
 
-    ``pv (12, N)``: per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2) and
-    forward.
+    ``index, view (N,)``: the pixels' flat index into ``(B, H, W)`` and their view. ``pv (12, N)``:
+    per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2) and forward.
     """
     dt = yf.dtype
+    p_in_view = index - view * (h * w)
+    r = floordiv(p_in_view, w)  # (compiled: through float64, see raster.floordiv)
+    c = p_in_view - r * w
     tid = key & 0xFFFFFFFF
     xn, yn = pixel_centre_ndc(c, r, w, h, dt, dx, dy)
     ex, ey, ez = pv[0], pv[1], pv[2]
@@ -166,7 +166,7 @@ def _surface(r, c, key, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int
     q = tid >> 1
     odd = tid & 1
     half1 = odd.to(dt)  # 1.0 on the second triangle of the quad: selects with lerp (torch.where is ~10x slower)
-    i = q // n
+    i = floordiv(q, n)
     j = q - i * n
     base = i * (n + 1) + j
     if per_view:
