@@ -400,7 +400,7 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
         vis = [shadow_factor(uv, h_at, tangent_light(k, v, surf.position), height, scene.height_scale,
                              scene.shadows.layers, scene.shadows.softness)[:, None] for k, v, _ in lights]
     rgb, n = shade_pixels(scene.normal, surf.normal, maps.get("normal"), prep.flip_green, surf.position, albedo,
-                          eye, lights, ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model, visibility=vis)
+                          eye, lights, ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model, visibility=vis)[:2]
     if ao is None:
         ao = torch.ones_like(albedo[:, :1])
     return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}

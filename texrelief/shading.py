@@ -104,7 +104,14 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
     Returns:
         ``(..., 3)`` colour clamped to [0, 1].
     """
+    return _phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao, model, visibility)[0]
+
+
+def _phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao, model, visibility):
+    """:func:`phong`, and its per-pixel terms: the view vector, then n . u_L and the specular
+    power of each light."""
     v = normalize3(eye - position)
+    terms = [v]
     ia = ka if ao is None else ka * ao
     diffuse = torch.zeros_like(albedo)
     spec = torch.zeros_like(albedo)
@@ -124,18 +131,21 @@ def phong(position, normal, albedo, eye, lights, ka, kd, ks, shininess, ao=None,
             base = (r * v).sum(-1, keepdim=True)
         if visibility is not None:
             col = col * visibility[li]
+        power = _power(base.clamp(0, 1), shininess)
+        terms += [ndl, power]
         diffuse = diffuse + col * (kd * ndl.clamp(0, 1))
-        spec = spec + col * (ks * _power(base.clamp(0, 1), shininess))
-    return ((ia + diffuse) * albedo + spec).clamp(0, 1)
+        spec = spec + col * (ks * power)
+    return ((ia + diffuse) * albedo + spec).clamp(0, 1), terms
 
 
 @maybe_compiled
 def shade_pixels(normal_mode: str, geometry_normal, normal_rgb, flip_green: bool, position, albedo, eye, lights,
                  ka, kd, ks, shininess, ao=None, model="phong", visibility=None):
     """Shading normal (decoded map through the TBN frame, or geometry / flat) and Phong in one
-    function, so that ``compile=True`` fuses them. Returns ``(rgb, normal)``, each ``(..., 3)``."""
+    function, so that ``compile=True`` fuses them. Returns ``(rgb, normal)``, each ``(..., 3)``,
+    then Phong's per-pixel terms: outputs too, so that compiled, Inductor computes them once
+    instead of once per colour channel (the specular power three times)."""
     tn = decode_normal(normal_rgb, flip_green) if normal_rgb is not None else None
     n = shading_normal(normal_mode, geometry_normal, tn)
-    rgb = phong.eager(position, n, albedo, eye, lights, ka, kd, ks, shininess, ao=ao, model=model,
-                      visibility=visibility)
-    return rgb, n
+    rgb, terms = _phong(position, n, albedo, eye, lights, ka, kd, ks, shininess, ao, model, visibility)
+    return (rgb, n) + tuple(terms)
