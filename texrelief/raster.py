@@ -570,8 +570,8 @@ def floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
     """``a // d`` of a non-negative int64 tensor by a positive int, ``a + d < 2**53``.
 
     Compiled, through float64: Inductor's vectorised int64 division by a size it does not know
-    is a scalar loop (~40% of the triangle set-up); a float64 quotient, correctly rounded, stays
-    below the next integer when ``a + d < 2**53``, so its truncation is exact.
+    is a scalar loop (5-10% slower compiled triangle set-up); a float64 quotient, correctly
+    rounded, stays below the next integer when ``a + d < 2**53``, so its truncation is exact.
     """
     if torch.compiler.is_compiling():
         return (a.to(torch.float64) / d).to(torch.int64)
