@@ -27,7 +27,7 @@ _MIN_VZ = 1e-6
 #: texture unit's lerps) into a miss at k = 0
 _HIT_ULPS = 4
 #: the march looks at its working set every this many layers and drops the rays that have hit
-#: once they are at least this fraction of it (see :func:`march`)
+#: once they are at least this fraction of it (see :func:`march`; the shadow march too)
 COMPACT_EVERY = 4
 COMPACT_FRACTION = 0.5
 

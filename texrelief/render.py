@@ -330,9 +330,10 @@ def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, kee
         return _render_chunk(scene, prep, cams, sl, keep_gbuffer, fields, dest)
     acc = None
     gb = None
-    means = [f for f in ("depth", "ao", "position", "normal", "uv", "albedo") if f in fields]
+    means = [f for f in fields if f not in ("rgb", "mask", "coverage")]  # averaged over the drawn samples
+    per_sample = tuple(f for f in fields if f != "coverage")  # coverage comes from the masks
     for k, (dx, dy) in enumerate(offs):
-        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, keep_gbuffer and k == 0, fields)
+        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, keep_gbuffer and k == 0, per_sample)
         gb = r.gbuffer if k == 0 else gb
         m = r.mask.to(r.rgb.dtype)
         cur = {"rgb": r.rgb, "cov": m, **{f: getattr(r, f) for f in means}}  # zero where not drawn

@@ -45,17 +45,12 @@ import torch
 
 from ._checks import TexreliefError
 from ._compile import maybe_compiled
-from .parallax import _write_back
+from .parallax import COMPACT_EVERY, COMPACT_FRACTION, _write_back, inside_unit_square
 from .shading import normalize3, stack_last, take_rows
 
 __all__ = ["shadow_factor", "tangent_light"]
 
 HeightFetch = Callable[[torch.Tensor], torch.Tensor]
-
-#: the march looks at its working set every this many samples and drops the rays whose result is
-#: final once they are at least this fraction of it (see :func:`shadow_factor`)
-_COMPACT_EVERY = 4
-_COMPACT_FRACTION = 0.5
 
 #: a sample counts as under the surface beyond this many ulps (of the dtype) of the height scale, so
 #: that a ray starting exactly on the surface (H0 = s h(uv)) is not shadowed by rounding
@@ -170,11 +165,11 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
         w_uv, w_step_uv = w[0], w[1]
         surf = at_offset(w_uv, k_t, w_step_uv) if at_offset is not None else fetch(w_uv + k_t * w_step_uv)
         w[7], w[8] = _shadow_sample(surf, *w, k_t, scale, tol, inv_scale)
-        if not compact or k % _COMPACT_EVERY or k == kmax:
+        if not compact or k % COMPACT_EVERY or k == kmax:
             continue
         done = _finished(*w[:2], w[4], w[6], w[8], k_t, hard)
         left = (done == 0).nonzero()[:, 0]
-        if left.numel() > (1 - _COMPACT_FRACTION) * done.numel():
+        if left.numel() > (1 - COMPACT_FRACTION) * done.numel():
             continue
         full = _write_back(idx, full, (w[7], w[8]))
         if left.numel() == 0:
@@ -202,10 +197,8 @@ def _shadow_sample(surf, uv, step_uv, h0, step_h, nf, inv_nf, above, worst, unde
     the height map at ``uv + k step_uv``) and the new ``worst`` and ``under``. Flags are 0 / 1
     floats (compiled, no bool is stored: Inductor's CPU bool stores are ~10x slower than eager's)."""
     uv_k = uv + k * step_uv
-    u, v = uv_k[:, 0], uv_k[:, 1]
     # the surface is the unit square: past its border nothing casts a shadow (no wrap round)
-    inside = (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
-    live = (above > 0) & (k <= nf) & inside
+    live = (above > 0) & (k <= nf) & inside_unit_square(uv_k)
     pen = scale * surf[:, 0] - (h0 + k * step_h)
     hit = live & (pen > tol)
     weighted = pen * inv_scale * (1 - inv_nf * k)
