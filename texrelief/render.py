@@ -18,7 +18,7 @@ from .grid import Heightfield, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
 from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
 from .raster import rasterize_grid
-from .sampling import PaddedMap, PointSampler, prepare
+from .sampling import PaddedMap, PointSampler, prepare, prepare_packed
 from .scene import Scene
 from .shading import shade_pixels, take_rows
 from .shadows import shadow_factor, tangent_light
@@ -168,20 +168,20 @@ class _Prepared:
         self.height = prepare(mat.height)
         # maps fetched together at uv' are packed into one texture when their sizes agree
         names = ["albedo"] + (["normal"] if scene.normal == "map" else []) + (["ao"] if scene.ao else [])
-        self.groups = []  # (PaddedMap, [(name, first channel, channels)])
+        groups = []  # ([maps], [(name, first channel, channels)])
         for name in names:
             t = getattr(mat, name)
-            for g in self.groups:
-                if tuple(g[0].shape[2:]) == tuple(t.shape[2:]) and g[0].shape[0] == t.shape[0]:
-                    g[1].append((name, g[0].shape[1], t.shape[1]))
-                    g[0] = torch.cat([g[0], t], 1)
+            for maps, layout in groups:
+                if tuple(maps[0].shape[2:]) == tuple(t.shape[2:]) and maps[0].shape[0] == t.shape[0]:
+                    layout.append((name, layout[-1][1] + layout[-1][2], t.shape[1]))
+                    maps.append(t)
                     break
             else:
-                self.groups.append([t, [(name, 0, t.shape[1])]])
-        if scene.filtering == "bilinear":
-            self.groups = [(prepare(t), layout) for t, layout in self.groups]
+                groups.append(([t], [(name, 0, t.shape[1])]))
+        if scene.filtering == "bilinear":  # packed straight into the padded texture
+            self.groups = [(prepare_packed(maps), layout) for maps, layout in groups]
         else:  # a mip chain per packed group, built once per render
-            self.groups = [(build_mips(t), layout) for t, layout in self.groups]
+            self.groups = [(build_mips(torch.cat(maps, 1)), layout) for maps, layout in groups]
         displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given
         self.hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype)
         self.vnormals = vertex_normals(self.hf) if (displaced and scene.normal == "geometry") else None
