@@ -31,6 +31,32 @@ def test_a_budget_splits_the_views_into_chunks_with_the_same_result():
     assert torch.equal(a.mask, b.mask) and torch.allclose(a.rgb, b.rgb, atol=1e-6)
 
 
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_default_chunks_widen_with_threads_only_for_large_batches(threads):
+    """The CPU chunk is PIXELS_PER_CHUNK pixels; with T threads it is up to T times wider, but a
+    batch keeps at least 4 chunks (the peak memory: with half a batch in flight it passes 2x
+    the returned buffers), and it is never narrower than the one-thread chunk."""
+    from texrelief.render import PIXELS_PER_CHUNK
+    scene = Scene(material=Material.neutral())
+    saved = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for views, size in [(1, 256), (8, 256), (16, 256), (32, 256), (64, 256), (4, 512), (100, 64), (7, 1024)]:
+            cams = Cameras.orbit(views, width=size, height=size)
+            bs = plan_batch(scene, cams, None)
+            one = max(1, PIXELS_PER_CHUNK // (size * size))
+            assert min(one, views) <= bs <= views
+            assert bs * size * size <= max(PIXELS_PER_CHUNK * torch.get_num_threads(), size * size)
+            if bs > one:  # widened: 4 or more chunks in the batch
+                assert views // bs >= 4
+            elif torch.get_num_threads() > 1 and views >= 4 * torch.get_num_threads() * one:
+                assert bs > one  # a large batch on several threads is widened
+        # an explicit batch size is kept
+        assert plan_batch(scene, Cameras.orbit(32, width=256, height=256), None, batch_size=3) == 3
+    finally:
+        torch.set_num_threads(saved)
+
+
 def test_refusal_says_what_to_lower():
     scene = Scene(material=Material.neutral())
     cams = Cameras.orbit(64, width=1024, height=1024)

@@ -26,7 +26,11 @@ from .shadows import shadow_factor, tangent_light
 #: most trilinear taps along a footprint with ``filtering: anisotropic`` (as a 8x anisotropic filter)
 ANISOTROPY = 8
 #: pixels (views x H x W) shaded at once on a CPU when ``batch_size`` is not given (working set
-#: in cache, peak memory under 2x the returned buffers); on CUDA :data:`PIXELS_PER_CHUNK_CUDA`
+#: in cache, peak memory under 2x the returned buffers); on CUDA :data:`PIXELS_PER_CHUNK_CUDA`.
+#: With more threads, a batch of at least 4 such chunks per thread gets chunks that many times
+#: larger: on 2 threads, 32 views of the default scene in chunks of 8 views take 7-9% less time
+#: than in chunks of 4 (eager and compiled) and peak memory stays 1.6x the returned buffers;
+#: smaller batches keep the one-thread chunks (with half the batch in flight the peak passes 2x)
 PIXELS_PER_CHUNK = 1 << 18
 PIXELS_PER_CHUNK_CUDA = 1 << 22
 #: working bytes per pixel of a chunk in flight, per byte of the dtype (z-buffer, the drawn pixels'
@@ -78,8 +82,16 @@ def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=tor
     per chunk does not fit.
     """
     hw = cameras.height * cameras.width
-    per_chunk = PIXELS_PER_CHUNK if cameras.eye.device.type == "cpu" else PIXELS_PER_CHUNK_CUDA
-    bs = min(batch_size or max(1, per_chunk // hw), len(cameras))
+    b = len(cameras)
+    if batch_size is not None:
+        bs = batch_size
+    elif cameras.eye.device.type == "cpu":
+        bs = max(1, PIXELS_PER_CHUNK // hw)
+        wider = max(1, PIXELS_PER_CHUNK * torch.get_num_threads() // hw)
+        bs = max(bs, min(wider, b // 4))  # more threads: wider chunks, still 4 or more per batch
+    else:
+        bs = max(1, PIXELS_PER_CHUNK_CUDA // hw)
+    bs = min(bs, b)
     if max_memory is None:
         return bs
     while bs > 1 and estimate_memory(scene, cameras, bs, dtype, outputs)["total"] > max_memory:
@@ -206,7 +218,7 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         cameras: B views; the material must have 1 or B elements.
         device, dtype: override the material's.
         batch_size: views rendered at once (default: :data:`PIXELS_PER_CHUNK` pixels per chunk
-            on a CPU, :data:`PIXELS_PER_CHUNK_CUDA` on CUDA).
+            on a CPU, wider with more threads for large batches, :data:`PIXELS_PER_CHUNK_CUDA` on CUDA).
         keep_gbuffer: also return the raw G-buffer.
         progress: optional callable ``progress(done_views, total_views)``.
         compile: run the hot stages through ``torch.compile`` (see :mod:`texrelief._compile`;
