@@ -36,3 +36,38 @@ def test_compiled_floordiv_is_exact():
         k = torch.randint(0, (1 << 52) // d - 2, (2000,), generator=g)
         a = torch.cat([k * d - 1, k * d, k * d + d - 1, torch.randint(0, 1 << 40, (2000,), generator=g)]).clamp(min=0)
         assert torch.equal(fn(a, d), a // d), d
+
+
+def test_compiled_fine_grid_zbuffer_is_the_generic_paths():
+    """Compiled, the fine-grid cull tests lines of centres too (raster._PRETEST_LINE): the z-buffer
+    is still exactly the generic per-triangle path's."""
+    from texrelief._compile import compiling
+    from texrelief.grid import Heightfield, lattice_clip, triangle_corners
+    from texrelief.raster import new_zbuffer, rasterize_clip, rasterize_grid
+    n, w, h = 200, 64, 48
+    g = torch.Generator().manual_seed(5)
+    hf = Heightfield(n, torch.rand(1, n + 1, n + 1, generator=g) * 0.25)
+    cams = Cameras.look_at([(0.2, 1.3, 1.9), (-1.3, 1.2, 1.4), (0.1, 0.4, 2.2)], (0, 0, 0), fov_y=60, width=w,
+                           height=h)
+    clip = lattice_clip(hf, cams.full_matrix().to(hf.y.dtype), 0, n)
+    ci, cj = triangle_corners(n, torch.arange(2 * n * n))
+    ref = new_zbuffer(len(cams), h, w)
+    rasterize_clip(clip[:, ci, cj], h, w, ref)
+    from texrelief import raster
+    counted, setup = [], raster._setup_sorted
+
+    def counting(src, order, *args):  # the triangles that reach the set-up
+        counted.append(order.shape[0])
+        return setup(src, order, *args)
+    raster._setup_sorted = counting
+    try:
+        eager = rasterize_grid(hf, cams)
+        n_eager, counted[:] = sum(counted), []
+        with compiling(True):
+            got = rasterize_grid(hf, cams)
+        n_compiled = sum(counted)
+    finally:
+        raster._setup_sorted = setup
+    assert torch.equal(eager, ref) and torch.equal(got, ref)
+    assert (ref != torch.iinfo(torch.int64).max).sum() > 2000
+    assert n_compiled < 0.9 * n_eager  # the lines of centres were culled

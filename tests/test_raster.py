@@ -235,3 +235,41 @@ def test_grid_path_equals_the_generic_triangle_path(n, size, eye, device):
         got = zgrid(hf, cams, triangles_per_block=tpb)
         assert torch.equal(got, ref)
     assert (ref != torch.iinfo(torch.int64).max).sum() > 1000
+
+
+@pytest.mark.parametrize("line", [1, 2, 3])
+def test_line_pretest_drops_only_triangles_that_miss_every_centre_of_their_box(line):
+    """raster._outside_line_box (the fine-grid cull) against a float64 point-in-triangle test of every
+    centre of a one-row or one-column box: it never drops a triangle holding one of them, and it
+    drops most of the others (the cull is conservative, not vacuous)."""
+    from texrelief.raster import _FX, _FY, _outside_line_box
+    g = torch.Generator().manual_seed(line)
+    n = 20000
+    # small random triangles in pixel units around the origin
+    corners = torch.rand(3, 2, n, generator=g, dtype=torch.float64) * torch.rand(1, 1, n, generator=g,
+                                                                              dtype=torch.float64) * 3.5 - 0.7
+    recs = []
+    for k in range(3):
+        r = torch.zeros(9, n, dtype=torch.float32)
+        r[_FX], r[_FY] = corners[k, 0].float(), corners[k, 1].float()
+        recs.append(r)
+    fx, fy = corners[:, 0], corners[:, 1]
+    c0, c1 = torch.ceil(fx.amin(0) - 1e-3), torch.floor(fx.amax(0) + 1e-3)
+    r0, r1 = torch.ceil(fy.amin(0) - 1e-3), torch.floor(fy.amax(0) + 1e-3)
+    nc, nr = (c1 - c0 + 1).clamp(0, 17), (r1 - r0 + 1).clamp(0, 17)
+    miss = _outside_line_box(*recs, c0.float(), r0.float(), nc.float(), nr.float(), line)
+
+    def inside(px, py):  # float64, either orientation, edges included
+        e = [(fx[(i + 1) % 3] - fx[i]) * (py - fy[i]) - (fy[(i + 1) % 3] - fy[i]) * (px - fx[i]) for i in range(3)]
+        return ((e[0] >= 0) & (e[1] >= 0) & (e[2] >= 0)) | ((e[0] <= 0) & (e[1] <= 0) & (e[2] <= 0))
+
+    is_line = (torch.minimum(nc, nr) == 1) & (torch.maximum(nc, nr) <= line)
+    holds = torch.zeros(n, dtype=torch.bool)
+    along = nc > 1
+    for k in range(17):
+        cx, cy = c0 + k * along, r0 + k * ~along
+        holds |= (k < torch.maximum(nc, nr)) & inside(cx, cy)
+    assert not (miss & holds).any()  # conservative
+    assert not (miss & ~is_line).any()  # only boxes of one row or column, up to `line` centres
+    candidates = is_line & ~holds
+    assert candidates.sum() > 1000 and (miss & candidates).sum() > 0.9 * candidates.sum()

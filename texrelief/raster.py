@@ -684,10 +684,11 @@ def _grid_classes(v00, v01, v10, v11, lut, w: int, h: int, pretest: bool = True)
     centre -- the class :func:`_classify` gives the box :func:`_setup` records (``lut``:
     :func:`_class_table`).
 
-    With ``pretest``, a triangle whose box holds exactly one centre (most of them on fine
-    grids) is also tested against that centre in screen space, from the corners' pixel
-    coordinates, and dropped when outside by more than a margin far above float32 rounding --
-    a conservative cull; the exact homogeneous test decides every triangle kept.
+    With ``pretest``, a triangle whose box holds one centre (most of them on fine grids), or
+    compiled one row or one column of at most :data:`_PRETEST_LINE` centres, is also tested
+    against those centres in screen space, from the corners' pixel coordinates, and dropped when outside all
+    of them by more than a margin far above float32 rounding -- a conservative cull; the exact
+    homogeneous test decides every triangle kept (:func:`_outside_line_box`).
     """
     vs = (v00, v01, v10, v11)
     out = []
@@ -700,22 +701,47 @@ def _grid_classes(v00, v01, v10, v11, lut, w: int, h: int, pretest: bool = True)
         c0, c1, r0, r1 = c0.clamp(0, w - 1), c1.clamp(max=w - 1), r0.clamp(0, h - 1), r1.clamp(max=h - 1)
         nc, nr = (c1 - c0 + 1).clamp(0, 17), (r1 - r0 + 1).clamp(0, 17)  # 17: past the largest level
         drop = ~f_all
-        if pretest:  # the box's only centre (c0, r0) against the triangle, in pixel units
-            dx = [x[_FX] - c0 for x in (a, b, c)]
-            dy = [x[_FY] - r0 for x in (a, b, c)]
-            size = [p.abs() + q.abs() for p, q in zip(dx, dy)]
-            pos = neg = None
-            for u, v in ((0, 1), (1, 2), (2, 0)):  # the centre clearly on both sides of some edges: outside
-                e = dx[u] * dy[v] - dy[u] * dx[v]
-                m = _PRETEST_MARGIN * size[u] * size[v]
-                p, q = e > m, e < -m
-                pos, neg = (p, q) if pos is None else (pos | p, neg | q)
-            drop = drop | ((nc == 1) & (nr == 1) & pos & neg)
+        if pretest:  # the box's centres against the triangle, in pixel units, where the box is a line
+            # eager, the single centres only: testing lines costs its ops on every kept quad, more than
+            # the set-up they save (1000x1000 grid 8% slower); compiled, they are a few more flops
+            # in the same loop (5% faster)
+            line = _PRETEST_LINE if torch.compiler.is_compiling() else 1
+            drop = drop | _outside_line_box(a, b, c, c0, r0, nc, nr, line)
         # one look-up for the class: (state: 0 boxed, 1 dropped, 2 crossing) x box columns x box rows
         state = drop.to(nc.dtype) + cross.to(nc.dtype)  # crossing => not all in front => dropped too
         idx = ((state * 18 + nc) * 18 + nr).long()
         out.append(lut.index_select(0, idx.reshape(-1)).view(idx.shape))
     return out[0], out[1]
+
+
+#: longest box of one row or column whose centres :func:`_grid_classes` pre-tests when compiled
+#: (1000x1000 grid, 4 views at 512x512: 2 or 3 centres 5% faster than 1, 4 centres 2%)
+_PRETEST_LINE = 3
+
+
+def _outside_line_box(a, b, c, c0, r0, nc, nr, line: int):
+    """1 (bool) where a triangle (corner records ``a, b, c``) whose box of centres is one row or one
+    column of at most ``line`` centres (``c0, r0``: its first; ``nc x nr``) clearly misses every
+    one of them, in screen space: each centre lies clearly on both sides of some edges (a margin
+    far above float32 rounding). Conservative: the exact homogeneous test decides the rest."""
+    fx = [x[_FX] - c0 for x in (a, b, c)]
+    fy = [x[_FY] - r0 for x in (a, b, c)]
+    extent = torch.maximum(nc, nr)
+    miss = (torch.minimum(nc, nr) == 1) & (extent <= line)
+    along_x = (nc > 1).to(fx[0].dtype) if line > 1 else None  # the centres run along the row, else down the column
+    for k in range(line):
+        dx = [x - k * along_x for x in fx] if k else fx
+        dy = [y - k * (1 - along_x) for y in fy] if k else fy
+        size = [p.abs() + q.abs() for p, q in zip(dx, dy)]
+        pos = neg = None
+        for u, v in ((0, 1), (1, 2), (2, 0)):  # the centre clearly on both sides of some edges: outside
+            e = dx[u] * dy[v] - dy[u] * dx[v]
+            m = _PRETEST_MARGIN * size[u] * size[v]
+            p, q = e > m, e < -m
+            pos, neg = (p, q) if pos is None else (pos | p, neg | q)
+        outside = pos & neg
+        miss = miss & (outside | (extent <= k)) if k else miss & outside  # centres past the box: missed
+    return miss
 
 
 def resolve(zbuf: torch.Tensor, b: int, h: int, w: int):
