@@ -488,14 +488,19 @@ def _triangles_per_block(device) -> int:
     return TRIANGLES_PER_BLOCK * max(1, threads)
 
 
-#: quad-views of the lattice projected at once on a CPU, per thread; on CUDA ``1 << 21``
+#: quad-views of the lattice projected at once on a CPU: this many per thread, and as many more
+#: (so 2**17 on one thread, 3 * 2**16 on two); on CUDA ``1 << 21``. Against 2**16 per thread, the
+#: 1000x1000 grid (4 views at 512x512) renders 4-7% faster on one thread and 4-6% on two,
+#: eager and compiled (fewer blocks, so fewer calls: 63 blocks of 16 rows took ~540 compiled calls),
+#: at a peak of 1.8x (one thread) the returned buffers; 2**17 per thread on two threads gave
+#: the same speed at 1.96x
 QUADS_PER_BLOCK = 1 << 16
 
 
 def _quads_per_block(device) -> int:
     if torch.device(device).type != "cpu":
         return 1 << 21
-    return QUADS_PER_BLOCK * max(1, torch.get_num_threads())
+    return QUADS_PER_BLOCK * (max(1, torch.get_num_threads()) + 1)
 
 
 def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = None,
