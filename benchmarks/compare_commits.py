@@ -3,6 +3,7 @@
     python benchmarks/compare_commits.py c43b411 HEAD                 # default scene, 16 views, 1 thread, eager
     python benchmarks/compare_commits.py c43b411 . --compile --threads 2
     python benchmarks/compare_commits.py HEAD~1 . --image-only --rounds 15
+    python benchmarks/compare_commits.py HEAD~1 . --parallax occlusion --compile     # flat bricks, 32 layers
 
 On a shared machine two runs of the benchmark suite minutes apart can differ by 10-30%; timing
 each commit's render in turn, round after round, in the same process exposes them all to the
@@ -47,6 +48,8 @@ def main():
     ap.add_argument("--grid", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=11)
     ap.add_argument("--image-only", action="store_true", help="render(..., outputs=()) where a commit has it")
+    ap.add_argument("--parallax", default=None, help="a parallax mode, 32 layers, on the flat bricks preset "
+                    "(the parallax benchmarks' scene) instead of the default scene")
     args = ap.parse_args()
     import torch
     torch.set_num_threads(args.threads)
@@ -56,7 +59,11 @@ def main():
         calls = {}
         for k, rev in enumerate(args.revs):
             tr = load(rev, k, tmp)
-            scene = tr.Scene(material=tr.Material.preset("stones"), grid=args.grid)
+            if args.parallax:
+                scene = tr.Scene(material=tr.Material.preset("bricks"), grid=args.grid, displace=False,
+                                 parallax=tr.Parallax(mode=args.parallax, layers=32))
+            else:
+                scene = tr.Scene(material=tr.Material.preset("stones"), grid=args.grid)
             cams = tr.Cameras.orbit(args.views, elevation=40.0, distance=3.2, azimuth0=20.0, width=args.size,
                                     height=args.size)
             kw = {"compile": args.compile}
@@ -78,7 +85,8 @@ def main():
                 times[k].append(time.perf_counter() - t0)
             print(f"\rround {r + 1}/{args.rounds}", end="", file=sys.stderr, flush=True)
         print(file=sys.stderr)
-        print(f"default scene (stones, grid {args.grid}), {args.views} views at {args.size}x{args.size}, "
+        what = f"flat bricks ({args.parallax} parallax" if args.parallax else "default scene (stones"
+        print(f"{what}, grid {args.grid}), {args.views} views at {args.size}x{args.size}, "
               f"{args.threads} thread(s), {'compiled' if args.compile else 'eager'}, median of {args.rounds}")
         first = None
         for k, v in times.items():

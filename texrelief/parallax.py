@@ -15,6 +15,7 @@ from typing import Callable
 import torch
 
 from ._compile import maybe_compiled
+from .sampling import _offset_grid
 from .shading import normalize3, stack_last, take_rows
 
 HeightFetch = Callable[[torch.Tensor], torch.Tensor]
@@ -93,16 +94,32 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     # (H_{k-1} - s h(uv_{k-1})) and the gap at it (<= 0); and whether the hit is at k = 0 (first)
     w_h, w_gp, w_gh = torch.zeros_like(found), torch.zeros_like(found), torch.zeros_like(found)
     gap_prev = torch.zeros_like(found)
-    for k in range(n + 1):
+    # a fetch that takes its coordinates from elsewhere gets each next sample's from the call that
+    # records this one (one compiled call a sample instead of two)
+    ahead = hasattr(height, "at_grid")
+    grid = None  # the coordinates of sample k, when the previous call computed them
+
+    def ray_height(k, w_n):
         if per_pixel:
-            hk = scale * (1.0 - k / w_n).clamp(min=0)
-        else:  # a 0-d tensor: torch.compile would specialise on a Python float, once per layer
-            hk = torch.full((), 1.0 - k / n, dtype=uv.dtype, device=uv.device) * scale
-        at_offset = getattr(w_height, "at_offset", None)
-        surf = at_offset(w_uv, hk, w_d) if at_offset is not None else w_height(w_uv + hk * w_d)
+            return scale * (1.0 - k / w_n).clamp(min=0)
+        # a 0-d tensor: torch.compile would specialise on a Python float, once per layer
+        return torch.full((), 1.0 - k / n, dtype=uv.dtype, device=uv.device) * scale
+
+    hk = ray_height(0, w_n)
+    for k in range(n + 1):
+        if grid is not None:
+            surf = w_height.at_grid(w_uv, grid)
+        else:
+            at_offset = getattr(w_height, "at_offset", None)
+            surf = at_offset(w_uv, hk, w_d) if at_offset is not None else w_height(w_uv + hk * w_d)
         force = (k >= w_n).to(uv.dtype) if per_pixel else None
-        gap, new, found, w_h, w_gp, w_gh = _record_hit(hk, surf, scale, tol, k == n, force, found, w_h,
-                                                       gap_prev, w_gp, w_gh)
+        # the next sample's coordinates too, unless the working set may change before it
+        checks = compact and k % COMPACT_EVERY == COMPACT_EVERY - 1 or not compact and k % 8 == 7
+        hk_next = ray_height(k + 1, w_n) if k < n else None
+        nxt = (w_uv, w_d, hk_next, w_height.pm.h, w_height.pm.w) if ahead and k < n and not checks else None
+        gap, new, found, w_h, w_gp, w_gh, grid = _record_hit(hk, surf, scale, tol, k == n, force, found, w_h,
+                                                             gap_prev, w_gp, w_gh, nxt)
+        hk = hk_next
         if k == 0:
             first = new > 0
         gap_prev = gap
@@ -123,6 +140,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
                 take_rows(t, keep) for t in (w_uv, w_d, gap_prev, w_h, w_gp, w_gh, found))
             w_n = None if w_n is None else w_n.index_select(0, keep)
             w_height = height.subset(idx)
+            hk = ray_height(k + 1, w_n)
     h_hit, gap_at_prev, gap_at_hit = _write_back(idx, records, (w_h, w_gp, w_gh))
     if refine == "none":
         return uv + h_hit * d
@@ -160,12 +178,18 @@ def _write_back(idx, full, part):
 
 
 @maybe_compiled
-def _record_hit(hk, surf, scale, tol: float, last: bool, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit):
+def _record_hit(hk, surf, scale, tol: float, last: bool, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit,
+                nxt=None):
     """One sample of the march: the gap ``H_k - s h``, the hit test (forced at the base, or where
     ``force`` is 1), and the records of the first hit. Flags are 0 / 1 floats: each record is
     written once by adding ``new * value`` (exact, values finite; ~10x cheaper than torch.where
     on CPUs), and compiled, no bool tensor is stored (Inductor's CPU bool stores are ~10x slower
-    than eager's)."""
+    than eager's). With ``nxt = (uv, d, H_{k+1}, map h, map w)`` also the lookup coordinates of
+    the next sample (:meth:`~texrelief.sampling.PointSampler.offset_grid`), else None."""
+    grid = None
+    if nxt is not None:
+        n_uv, n_d, n_hk, mh, mw = nxt
+        grid = _offset_grid.eager(n_uv, n_hk, n_d, mh, mw)
     gap = hk - scale * surf
     if last:
         hit = torch.ones_like(found)
@@ -177,7 +201,7 @@ def _record_hit(hk, surf, scale, tol: float, last: bool, force, found, h_hit, ga
     h_hit = h_hit + new * hk
     gap_at_prev = torch.addcmul(gap_at_prev, new, gap_prev)
     gap_at_hit = torch.addcmul(gap_at_hit, new, gap)
-    return gap, new, torch.maximum(found, hit), h_hit, gap_at_prev, gap_at_hit
+    return gap, new, torch.maximum(found, hit), h_hit, gap_at_prev, gap_at_hit, grid
 
 
 def _wants_grad(uv, v_t, scale, height) -> bool:

@@ -150,6 +150,15 @@ class PointSampler:
         parallax march's fetch)."""
         return self._fetch(uv, _offset_grid(uv, t, d, self.pm.h, self.pm.w) if uv.shape[0] else None)
 
+    def offset_grid(self, uv: torch.Tensor, t: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """The lookup coordinates of :meth:`at_offset` (``uv + t * d``), for :meth:`at_grid`."""
+        return _offset_grid.eager(uv, t, d, self.pm.h, self.pm.w)
+
+    def at_grid(self, uv: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+        """The fetch at coordinates from :meth:`offset_grid` (computed elsewhere, e.g. inside
+        another compiled call); ``uv`` gives the points' count, dtype and device."""
+        return self._fetch(uv, grid if uv.shape[0] else None)
+
     def _fetch(self, uv: torch.Tensor, grid: torch.Tensor | None) -> torch.Tensor:
         pm = self.pm
         data = pm.data if pm.data.dtype == uv.dtype else pm.data.to(uv.dtype)
