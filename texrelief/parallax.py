@@ -185,7 +185,7 @@ def _record_hit(hk, surf, scale, tol: float, last: bool, force, found, h_hit, ga
     written once by adding ``new * value`` (exact, values finite; ~10x cheaper than torch.where
     on CPUs), and compiled, no bool tensor is stored (Inductor's CPU bool stores are ~10x slower
     than eager's). With ``nxt = (uv, d, H_{k+1}, map h, map w)`` also the lookup coordinates of
-    the next sample (:meth:`~texrelief.sampling.PointSampler.offset_grid`), else None."""
+    the next sample, for :meth:`~texrelief.sampling.PointSampler.at_grid` (else None)."""
     grid = None
     if nxt is not None:
         n_uv, n_d, n_hk, mh, mw = nxt

@@ -492,8 +492,8 @@ def _triangles_per_block(device) -> int:
 #: (so 2**17 on one thread, 3 * 2**16 on two); on CUDA ``1 << 21``. Against 2**16 per thread, the
 #: 1000x1000 grid (4 views at 512x512) renders 4-7% faster on one thread and 4-6% on two,
 #: eager and compiled (fewer blocks, so fewer calls: 63 blocks of 16 rows took ~540 compiled calls),
-#: at a peak of 1.8x (one thread) the returned buffers; 2**17 per thread on two threads gave
-#: the same speed at 1.96x
+#: at a peak of 1.8x (one thread) and 1.9x (two) the returned buffers; 2**17 per thread on two
+#: threads gave the same speed at 1.96x
 QUADS_PER_BLOCK = 1 << 16
 
 
@@ -691,9 +691,10 @@ def _grid_classes(v00, v01, v10, v11, lut, w: int, h: int, pretest: bool = True)
 
     With ``pretest``, a triangle whose box holds one centre (most of them on fine grids), or
     compiled one row or one column of at most :data:`_PRETEST_LINE` centres, is also tested
-    against those centres in screen space, from the corners' pixel coordinates, and dropped when outside all
-    of them by more than a margin far above float32 rounding -- a conservative cull; the exact
-    homogeneous test decides every triangle kept (:func:`_outside_line_box`).
+    against those centres in screen space, from the corners' pixel coordinates, and dropped
+    when outside all of them by more than a margin far above float32 rounding -- a
+    conservative cull; the exact homogeneous test decides every triangle kept
+    (:func:`_outside_line_box`).
     """
     vs = (v00, v01, v10, v11)
     out = []
@@ -733,7 +734,7 @@ def _outside_line_box(a, b, c, c0, r0, nc, nr, line: int):
     fy = [x[_FY] - r0 for x in (a, b, c)]
     extent = torch.maximum(nc, nr)
     miss = (torch.minimum(nc, nr) == 1) & (extent <= line)
-    along_x = (nc > 1).to(fx[0].dtype) if line > 1 else None  # the centres run along the row, else down the column
+    along_x = (nc > 1).to(fx[0].dtype) if line > 1 else None  # 1: the centres run along the row
     for k in range(line):
         dx = [x - k * along_x for x in fx] if k else fx
         dy = [y - k * (1 - along_x) for y in fy] if k else fy

@@ -40,8 +40,8 @@ def prepare(tex: torch.Tensor) -> PaddedMap:
 def prepare_packed(texs) -> PaddedMap:
     """:func:`prepare` of the maps ``texs`` (each ``(M, C_k, h, w)``, same M, h, w) concatenated
     along the channels, written straight into the padded (channels-last) storage: one copy of
-    each map and of the border, instead of a concatenation, a padding and a layout change (3x
-    faster: the default scene's 7-channel 512 x 512 texture takes 1.1 ms instead of 3.6)."""
+    each map and of the border, instead of a concatenation, a padding and a layout change (the
+    default scene's 7-channel 512 x 512 texture: 1.7 ms instead of 3.2 on one thread)."""
     m, _, h, w = texs[0].shape
     c = sum(t.shape[1] for t in texs)
     buf = torch.empty(m, h + 2, w + 2, c, dtype=texs[0].dtype, device=texs[0].device)
@@ -150,13 +150,9 @@ class PointSampler:
         parallax march's fetch)."""
         return self._fetch(uv, _offset_grid(uv, t, d, self.pm.h, self.pm.w) if uv.shape[0] else None)
 
-    def offset_grid(self, uv: torch.Tensor, t: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-        """The lookup coordinates of :meth:`at_offset` (``uv + t * d``), for :meth:`at_grid`."""
-        return _offset_grid.eager(uv, t, d, self.pm.h, self.pm.w)
-
     def at_grid(self, uv: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-        """The fetch at coordinates from :meth:`offset_grid` (computed elsewhere, e.g. inside
-        another compiled call); ``uv`` gives the points' count, dtype and device."""
+        """The fetch at lookup coordinates computed elsewhere (``_offset_grid(uv, t, d, pm.h, pm.w)``
+        inside another compiled call: the parallax march's); ``uv`` gives the points' count."""
         return self._fetch(uv, grid if uv.shape[0] else None)
 
     def _fetch(self, uv: torch.Tensor, grid: torch.Tensor | None) -> torch.Tensor:
