@@ -88,6 +88,16 @@ def test_grid_1000(benchmark, threads, stones, compile_):
     run_views(benchmark, lambda: render(scene, cams, compile=compile_), 4, threads, rounds=3, compile=compile_)
 
 
+@pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
+def test_grid_1000_image_only(benchmark, threads, stones, compile_):
+    """The 1000x1000 grid, 4 views at 512x512, returning the image alone (``outputs=()``)."""
+    benchmark.group = "grid-1000-512"
+    scene = Scene(material=stones, grid=1000)
+    cams = orbit(4, 512)
+    run_views(benchmark, lambda: render(scene, cams, compile=compile_, outputs=()), 4, threads, rounds=3,
+              compile=compile_, outputs="image")
+
+
 @pytest.mark.parametrize("how", ["one-call", "per-view-calls"])
 def test_batching_pays(benchmark, threads, stones, how):
     """32 views in one call against 32 calls of one view (compare the two medians)."""
