@@ -32,11 +32,6 @@ def maybe_compiled(fn):
     return wrapper
 
 
-def enabled() -> bool:
-    """Whether the :func:`maybe_compiled` functions run compiled now (inside :func:`compiling`)."""
-    return _state["enabled"]
-
-
 @contextlib.contextmanager
 def compiling(enabled: bool = True):
     """Within this block the :func:`maybe_compiled` functions run compiled (when ``enabled``)."""

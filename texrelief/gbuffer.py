@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import torch
 
-from ._compile import enabled as compile_enabled
 from ._compile import maybe_compiled
 from .cameras import NEAR, pixel_centre_ndc
 from .grid import Heightfield
@@ -130,12 +129,10 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     tx = ty * (w / h)
     # per-view constants, one row each, repeated over the view's pixels (contiguous runs: no gather)
     per_view = torch.cat([cams.eye, tx[:, None] * right, ty[:, None] * up, -back], 1)
-    # compiled, _surface reads them from the table by view in its loop (no (12, N) copy);
-    # eager, a copy of contiguous runs is cheaper than a gather
-    pv = None if compile_enabled() else per_pixel(per_view, counts).t()
+    pv = per_pixel(per_view, counts).t()
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
-    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, key, view, pv, per_view, hf.y.reshape(-1), vn, hf.n,
+    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, key, view, pv, hf.y.reshape(-1), vn, hf.n,
                                                     hf.y.shape[0] > 1, h, w, float(dx), float(dy), derivatives)
     # A pixel whose ray lies in its triangle's plane (the eye exactly on the surface, the triangle seen
     # edge-on) has no intersection: the plane solve gives t = 0, the eye itself, where the rasterizer's
@@ -150,17 +147,14 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
 
 
 @maybe_compiled
-def _surface(index, key, view, pv, table, yf, vn, n: int, per_view: bool, h: int, w: int,
+def _surface(index, key, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
              dx: float = 0.0, dy: float = 0.0, derivatives: bool = False):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring).
 
     ``index, view (N,)``: the pixels' flat index into ``(B, H, W)`` and their view. ``pv (12, N)``:
-    per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2) and forward, or None:
-    then they are read from ``table (B, 12)`` by view.
+    per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2) and forward.
     """
     dt = yf.dtype
-    if pv is None:
-        pv = table.index_select(0, view).t()
     p_in_view = index - view * (h * w)
     r = floordiv(p_in_view, w)  # (compiled: through float64, see raster.floordiv)
     c = p_in_view - r * w
