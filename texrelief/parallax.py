@@ -113,10 +113,10 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
             at_offset = getattr(w_height, "at_offset", None)
             surf = at_offset(w_uv, hk, w_d) if at_offset is not None else w_height(w_uv + hk * w_d)
         force = (k >= w_n).to(uv.dtype) if per_pixel else None
-        # the next sample's coordinates too, unless the working set may change before it
-        checks = compact and k % COMPACT_EVERY == COMPACT_EVERY - 1 or not compact and k % 8 == 7
+        # the next sample's coordinates too, unless the working set may shrink before it
+        shrinks = compact and k % COMPACT_EVERY == COMPACT_EVERY - 1
         hk_next = ray_height(k + 1, w_n) if k < n else None
-        nxt = (w_uv, w_d, hk_next, w_height.pm.h, w_height.pm.w) if ahead and k < n and not checks else None
+        nxt = (w_uv, w_d, hk_next, w_height.pm.h, w_height.pm.w) if ahead and k < n and not shrinks else None
         gap, new, found, w_h, w_gp, w_gh, grid = _record_hit(hk, surf, scale, tol, k == n, force, found, w_h,
                                                              gap_prev, w_gp, w_gh, nxt)
         hk = hk_next
