@@ -273,3 +273,35 @@ def test_line_pretest_drops_only_triangles_that_miss_every_centre_of_their_box(l
     assert not (miss & ~is_line).any()  # only boxes of one row or column, up to `line` centres
     candidates = is_line & ~holds
     assert candidates.sum() > 1000 and (miss & candidates).sum() > 0.9 * candidates.sum()
+
+
+def test_dense_keys_32_bit_form_gives_the_int64_form_keys(monkeypatch):
+    """raster._dense_keys on float boxes and int32 ids (the form compiled CPU renders use, see
+    raster._draw_classes) gives exactly the pixels and keys of the int64 form, for triangle ids up
+    to 2**31 - 1 and candidates outside, behind or past the far plane (EMPTY)."""
+    from texrelief import raster as R
+    calls, dense = [], R._dense_keys
+
+    def spy(*args):
+        calls.append(args)
+        return dense(*args)
+    monkeypatch.setattr(R, "_dense_keys", spy)
+    g = torch.Generator().manual_seed(3)
+    b, t, h, w = 2, 3000, 40, 56
+    centre = torch.rand(b, t, 1, 2, generator=g) * 2.4 - 1.2
+    xy = centre + torch.randn(b, t, 3, 2, generator=g) * torch.rand(b, t, 1, 1, generator=g) * 0.15
+    wc = torch.rand(b, t, 1, 1, generator=g) * 60 + 0.05  # some past the far plane, some near the near plane
+    tri = torch.cat([xy * wc, wc.expand(b, t, 3, 1)], -1)
+    zbuf = R.new_zbuffer(b, h, w)
+    R.rasterize_clip(tri, h, w, zbuf, id_offset=2 ** 31 - t)
+    assert calls
+    ids_seen, empty, drawn = 0, 0, 0
+    for rec, box, ids, *rest in calls:
+        assert box.dtype == ids.dtype == torch.int64  # eager: the int64 form
+        pix, key = dense.eager(rec, box, ids, *rest)[:2]
+        pix32, key32 = dense.eager(rec, box.to(rec.dtype), ids.to(torch.int32), *rest)[:2]
+        assert torch.equal(pix32, pix) and torch.equal(key32, key)
+        ids_seen = max(ids_seen, int(ids[R._TID].max()))
+        empty += int((key == R.EMPTY).sum())
+        drawn += int((key != R.EMPTY).sum())
+    assert ids_seen > 2 ** 31 - 100 and empty > 1000 and drawn > 1000

@@ -32,6 +32,11 @@ def maybe_compiled(fn):
     return wrapper
 
 
+def enabled() -> bool:
+    """Whether the :func:`maybe_compiled` functions run compiled now."""
+    return _state["enabled"]
+
+
 @contextlib.contextmanager
 def compiling(enabled: bool = True):
     """Within this block the :func:`maybe_compiled` functions run compiled (when ``enabled``)."""

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import _compile
 from ._compile import maybe_compiled
 from .cameras import FAR, NEAR, pixel_centre_ndc
 from .grid import Heightfield, lattice_block, lattice_clip_planar
@@ -377,6 +378,14 @@ def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: tor
     then ``_LARGE``); the classes, or parts of them, in that range are drawn."""
     k_all = rec.shape[1]
     start = 0
+    box, ids = irec[_R0:], irec[:_R0]
+    if _compile.enabled() and rec.device.type == "cpu" and k_all and zbuf.numel() < 2 ** 31 \
+            and int(irec[_TID].max()) < 2 ** 31:
+        # compiled on the CPU the dense blocks read the boxes as floats (exact: < 2^24) and the
+        # ids as int32: Inductor's AVX2 code loads every integer vector through a stack buffer
+        # (a store-forwarding stall) and emulates int64 compares and conversions lane by lane;
+        # its float loads are plain (2x on these tests on an AVX2-only CPU)
+        box, ids = box.to(rec.dtype), ids.to(torch.int32)
     for c, cnt in enumerate(counts[:_LARGE + 1]):
         a, b = max(start, first), min(start + cnt, first + k_all)
         start += cnt
@@ -390,7 +399,7 @@ def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: tor
         per = max(1, candidate_chunk // (bw * bh))
         for k0 in range(a, b, per):
             k1 = min(k0 + per, b)
-            pix, key = _dense_keys(rec[:, k0:k1], irec[:, k0:k1], bh, bw, h, w, zbuf.numel())[:2]
+            pix, key = _dense_keys(rec[:, k0:k1], box[:, k0:k1], ids[:, k0:k1], bh, bw, h, w, zbuf.numel())[:2]
             zbuf.scatter_reduce_(0, pix, key, reduce="amin")
 
 
@@ -411,32 +420,43 @@ def _keys(depth, tid, inside):
 
 
 @maybe_compiled
-def _dense_keys(rec, irec, bh: int, bw: int, h: int, w: int, size: int):
+def _dense_keys(rec, box, ids, bh: int, bw: int, h: int, w: int, size: int):
     """Pixel indices and z-buffer keys of the ``bh x bw`` blocks at each box's corner (``EMPTY``
     where not covered: scattering every candidate is cheaper than compacting the covered ones).
 
-    Candidates outside a triangle's box get NaN coordinates, so every comparison fails there.
-    Tensors are ``(..., K)``: the triangles innermost. Also returns the per-triangle terms
-    ``a * px (4, bw, K)`` and ``b * py + c (4, bh, K)`` of the edge functions (see the code).
+    ``box`` holds the rows ``_R0 .. _NC`` of the integer record, ``ids`` the rows ``_TID, _PIX``:
+    int64 both, or (compiled on the CPU, see :func:`_draw_classes`) float and int32, which give
+    the same results. Candidates outside a triangle's box get NaN coordinates, so every
+    comparison fails there. Tensors are ``(..., K)``: the triangles innermost. Also returns the
+    per-triangle terms ``a * px (4, bw, K)`` and ``b * py + c (4, bh, K)`` of the edge functions
+    (see the code).
     """
     dev, dt = rec.device, rec.dtype
-    dc = torch.arange(bw, device=dev)[:, None]
-    dr = torch.arange(bh, device=dev)[:, None]
-    px, py = pixel_centre_ndc(irec[_C0] + dc, irec[_R0] + dr, w, h, dt)
+    r0, c0, nr, nc = (box[i - _R0] for i in (_R0, _C0, _NR, _NC))
+    dc = torch.arange(bw, device=dev, dtype=box.dtype)[:, None]
+    dr = torch.arange(bh, device=dev, dtype=box.dtype)[:, None]
+    px, py = pixel_centre_ndc(c0 + dc, r0 + dr, w, h, dt)  # (integers below 2^24 are exact floats)
     nan = torch.full((), float("nan"), dtype=dt, device=dev)
-    px = torch.where(dc < irec[_NC], px, nan)  # (bw, K)
-    py = torch.where(dr < irec[_NR], py, nan)  # (bh, K)
+    px = torch.where(dc < nc, px, nan)  # (bw, K)
+    py = torch.where(dr < nr, py, nan)  # (bh, K)
     ax = rec[_A, None] * px  # (4, bw, K)
     byc = rec[_B, None] * py + rec[_C, None]  # (4, bh, K)
     # a block past the box may run past the image: those candidates are EMPTY, any index will do
-    pix = (irec[_PIX] + (dr * w + dc.view(1, bw))[:, :, None]).clamp_(max=size - 1)
+    off = torch.arange(bh, device=dev, dtype=ids.dtype)[:, None] * w + torch.arange(bw, device=dev, dtype=ids.dtype)
+    pix = (ids[_PIX] + off[:, :, None]).clamp_(max=size - 1)
     e = byc[:, :, None] + ax[:, None]  # (4, bh, bw, K): _edge_values, separably
     gt = e > rec[_THR, None, None]
     inside = gt[0] & gt[1] & gt[2] & gt[3]  # (bh, bw, K)
     # ax and byc are returned too: compiled, Inductor then stores them once and its loop over the
     # candidates reads them, instead of recomputing the pixel centres for each candidate and edge
     # (1.3x on these candidate tests, 0.5 ms per view of the default scene on one thread)
-    return pix.view(-1), _keys(rec[_ADET] / e[3], irec[_TID], inside).view(-1), ax, byc
+    depth = rec[_ADET] / e[3]
+    if ids.dtype == torch.int32:  # the same keys as _keys, from 32-bit halves
+        inside = inside & (depth >= NEAR) & (depth <= FAR)
+        hi = torch.where(inside, depth.view(torch.int32), EMPTY >> 32)
+        lo = torch.where(inside, ids[_TID], -1).to(torch.int64) & 0xFFFFFFFF
+        return pix.view(-1).to(torch.int64), ((hi.to(torch.int64) << 32) | lo).view(-1), ax, byc
+    return pix.view(-1), _keys(depth, ids[_TID], inside).view(-1), ax, byc
 
 
 @maybe_compiled
@@ -572,14 +592,14 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
 
 
 def floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
-    """``a // d`` of a non-negative int64 tensor by a positive int, ``a + d < 2**53``.
+    """``a // d`` of a non-negative integer tensor by a positive int, ``a + d < 2**53`` (same dtype).
 
     Compiled, through float64: Inductor's vectorised int64 division by a size it does not know
     is a scalar loop (5-10% slower compiled triangle set-up); a float64 quotient, correctly
     rounded, stays below the next integer when ``a + d < 2**53``, so its truncation is exact.
     """
     if torch.compiler.is_compiling():
-        return (a.to(torch.float64) / d).to(torch.int64)
+        return (a.to(torch.float64) / d).to(a.dtype)
     return a // d
 
 
