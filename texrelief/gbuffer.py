@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import _compile
 from ._compile import maybe_compiled
 from .cameras import NEAR, pixel_centre_ndc
 from .grid import Heightfield
@@ -132,8 +133,14 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     pv = per_pixel(per_view, counts).t()
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
-    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, key, view, pv, hf.y.reshape(-1), vn, hf.n,
+    # the two halves of the keys: triangle id and the rasterizer's depth bits
+    tid, zbits = key & 0xFFFFFFFF, key >> 32
+    if _compile.enabled() and zbuf.device.type == "cpu" and max(zbuf.numel(), hf.y.numel(), 2 * hf.n * hf.n) < 2 ** 31:
+        # compiled on the CPU, in int32 (see raster._draw_classes: Inductor's AVX2 code is slow on int64)
+        index, view, tid, zbits = (x.to(torch.int32) for x in (index, view, tid, zbits))
+    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, tid, zbits, view, pv, hf.y.reshape(-1), vn, hf.n,
                                                     hf.y.shape[0] > 1, h, w, float(dx), float(dy), derivatives)
+    index, view, tid = index.long(), view.long(), tid.long()
     # A pixel whose ray lies in its triangle's plane (the eye exactly on the surface, the triangle seen
     # edge-on) has no intersection: the plane solve gives t = 0, the eye itself, where the rasterizer's
     # rounding had let a depth >= near through. OpenGL draws nothing there (zero area): drop it.
@@ -147,18 +154,19 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
 
 
 @maybe_compiled
-def _surface(index, key, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
+def _surface(index, tid, zbits, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
              dx: float = 0.0, dy: float = 0.0, derivatives: bool = False):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring).
 
-    ``index, view (N,)``: the pixels' flat index into ``(B, H, W)`` and their view. ``pv (12, N)``:
-    per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2) and forward.
+    ``index, view (N,)``: the pixels' flat index into ``(B, H, W)`` and their view; ``tid, zbits
+    (N,)``: the halves of their z-buffer keys, triangle id and float32 depth bits (int64 all, or
+    int32 all). ``pv (12, N)``: per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2)
+    and forward.
     """
     dt = yf.dtype
     p_in_view = index - view * (h * w)
     r = floordiv(p_in_view, w)  # (compiled: through float64, see raster.floordiv)
     c = p_in_view - r * w
-    tid = key & 0xFFFFFFFF
     xn, yn = pixel_centre_ndc(c, r, w, h, dt, dx, dy)
     ex, ey, ez = pv[0], pv[1], pv[2]
     # pixel ray, of unit length along the view axis
@@ -185,7 +193,7 @@ def _surface(index, key, view, pv, yf, vn, n: int, per_view: bool, h: int, w: in
     den = ray[0] * nx + ray[1] * (d * d) + ray[2] * nz
     ok = (den.abs() > 1e-30).to(dt)
     den_s = torch.lerp(torch.ones_like(den), den, ok)
-    zdepth = (key >> 32).to(torch.int32).view(torch.float32).to(dt)  # the rasterizer's depth (edge-on fallback)
+    zdepth = zbits.to(torch.int32).view(torch.float32).to(dt)  # the rasterizer's depth (edge-on fallback)
     t = torch.lerp(zdepth, num / den_s, ok)
     p = [ex + t * ray[0], ey + t * ray[1], ez + t * ray[2]]
     pos = stack_last(p)
