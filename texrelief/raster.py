@@ -236,7 +236,7 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     rows.append(det.abs().to(dt))
     # one stack, not row-by-row writes (which torch.compile turns into a select over every row)
     rec = torch.stack(rows)
-    c0, c1, rr0, rr1 = (x.long() for x in _corner_span(r0, r1, r2))
+    c0, c1, rr0, rr1 = (x.to(tid.dtype) for x in _corner_span(r0, r1, r2))  # (int64, or int32 ids: int32)
     c0, c1, rr0, rr1 = c0.clamp(0, w - 1), c1.clamp(max=w - 1), rr0.clamp(0, h - 1), rr1.clamp(max=h - 1)
     nr, nc = rr1 - rr0 + 1, c1 - c0 + 1
     irec = torch.stack([tid, view * (h * w) + rr0 * w + c0, rr0, c0, nr, nc])
@@ -548,12 +548,17 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     # the screen-space pre-test pays where triangles are about a pixel or smaller
     pretest = 2 * n * n >= h * w // 2
     lut = _class_table(hf.y.device)  # (an argument of the compiled calls: a cache lookup in them would be a guard)
+    # compiled on the CPU the index arithmetic runs in int32 (see _draw_classes: Inductor's AVX2
+    # code is slow on int64), so does the set-up's integer record
+    small = _compile.enabled() and hf.y.device.type == "cpu" and max(b * h * w, 2 * n * n, b * (n + 1) * (n + 1)) < 2 ** 31
     r1 = 0
     while r1 < n:
         r0, r1 = r1, min(n, r1 + rows)
         vrec = _lattice_records(*lattice_block(hf, mats, r0, r1), h, w)  # (9, B, R+1, n+1)
         if pretest:  # fine grids: most quads hold no centre; classify the others, compacted
             q = _quad_keep(vrec, w, h).view(-1).nonzero()[:, 0]  # (view R + i) n + j
+            if small:
+                q = q.to(torch.int32)
             cls = _classes_at(vrec.view(_VREC, -1), q, lut, n, r1 - r0, w, h).view(-1)  # (2, Q)
         else:
             v = vrec
@@ -563,7 +568,7 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
         counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
         kept = sum(counts[:_DROPPED])
         if kept:
-            _draw_block(vrec, q, cls, counts, kept, r0, r1 - r0, n, h, w, zbuf, triangles_per_block)
+            _draw_block(vrec, q, cls, counts, kept, r0, r1 - r0, n, h, w, zbuf, triangles_per_block, small)
         # next block: about triangles_per_block survivors at this block's keep rate (fine grids keep few)
         rate = kept / (2.0 * b * (r1 - r0) * n)
         rows = max(1, min(max_rows, int(triangles_per_block / max(rate, 1e-3) // (2 * n * b))))
@@ -571,17 +576,19 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
 
 
 def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: int, h: int, w: int,
-                zbuf: torch.Tensor, triangles_per_block: int) -> None:
+                zbuf: torch.Tensor, triangles_per_block: int, small: bool = False) -> None:
     """Set up and draw the ``kept`` classified triangles of a lattice block, in class order.
 
     ``cls`` is flat over ``(B, 2, R, n)`` (``q`` None), or over ``(2, Q)`` for the quads ``q``
-    kept by :func:`_quad_keep`.
+    kept by :func:`_quad_keep`. With ``small``, indices are int32 (see :func:`rasterize_grid`).
     """
     # classes contiguous (stable: views in order), dropped cut
     order, counts = _merge_rare(torch.argsort(cls, stable=True)[:kept], counts)
     src = vrec.view(_VREC, -1)
     ncross = counts[_CROSS]
     boxed = kept - ncross  # dense and large classes, then the near-plane crossings
+    if small:  # (see rasterize_grid)
+        order = order.to(torch.int32)
     for p0 in range(0, boxed, triangles_per_block):
         part = order[p0:min(p0 + triangles_per_block, boxed)]
         rec, irec = _setup_sorted(src, part, q, n, nrows, r0, h, w)[:2]
