@@ -2,7 +2,8 @@
 
 Environment: ``TEXRELIEF_BENCH_DEVICE`` (default cpu), ``TEXRELIEF_BENCH_THREADS``
 (comma list, default ``1,2``), ``TEXRELIEF_BENCH_COMPILE=1`` to add the
-torch.compile variants, ``TEXRELIEF_BENCH_HUGE=1`` for the 10000x10000 grid.
+torch.compile variants, ``TEXRELIEF_BENCH_HUGE=1`` for the 10000x10000 grid,
+``TEXRELIEF_TUNE_ALLOCATOR=0`` to leave glibc's malloc as it is (see texrelief.allocator).
 Every benchmark records device, torch version, threads and the git commit in
 ``extra_info``; views/s is ``extra_info['views_per_s']`` (from the median).
 """
@@ -13,7 +14,12 @@ import subprocess
 import pytest
 import torch
 
+from texrelief.allocator import tune_allocator_unless_disabled
+
 DEVICE = torch.device(os.environ.get("TEXRELIEF_BENCH_DEVICE", "cpu"))
+# freed buffers stay in the process, as in the texrelief command: otherwise glibc's self-adjusting
+# thresholds make a run pay page faults or not by the luck of its history (see texrelief.allocator)
+ALLOCATOR_TUNED = tune_allocator_unless_disabled()
 THREADS = [int(t) for t in os.environ.get("TEXRELIEF_BENCH_THREADS", "1,2").split(",") if t]
 
 
@@ -36,7 +42,7 @@ def sync():
 def machine_info(threads: int) -> dict:
     name = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else platform.processor() or platform.machine()
     return {"device": str(DEVICE), "device_name": name, "torch": torch.__version__, "threads": threads,
-            "commit": COMMIT, "cpus": os.cpu_count()}
+            "commit": COMMIT, "cpus": os.cpu_count(), "allocator": "tuned" if ALLOCATOR_TUNED else "default"}
 
 
 @pytest.fixture(params=THREADS, ids=lambda t: f"threads{t}")

@@ -61,8 +61,11 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
         if device.type == "cuda":
             torch.cuda.synchronize(device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or platform.machine())
+    from .allocator import _applied
+    tuned = any(_applied.values())
     out(f"texrelief bench: device {device} ({name}), {torch.get_num_threads()} threads, torch {torch.__version__}, "
-        f"commit {_commit()}, {'compiled' if compile else 'eager'}{', quick' if quick else ''}")
+        f"commit {_commit()}, {'compiled' if compile else 'eager'}{', quick' if quick else ''}, "
+        f"allocator {'tuned' if tuned else 'default'}")
     results = {}
     for case in cases or list(CASES):
         scene, cams, kwargs = _case(case, device, quick)

@@ -91,6 +91,8 @@ def main(argv=None) -> int:
         parser.print_help()
         return EXIT_BAD_INPUT
     from ._checks import TexreliefError
+    from .allocator import tune_allocator_unless_disabled
+    tune_allocator_unless_disabled()  # a process of ours: keep freed buffers (see texrelief.allocator)
     try:
         return int(args.func(args) or 0)
     except TexreliefError as e:

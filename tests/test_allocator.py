@@ -1,0 +1,60 @@
+"""texrelief.tune_allocator: glibc then keeps freed buffers, so allocating again touches no new page."""
+import platform
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from texrelief import TexreliefError, tune_allocator
+
+GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+
+# In a fresh process tuned with mmap_threshold = argv[1]: three 20 MB buffers written and freed
+# together, 30 times; prints what tune_allocator returned and the minor page faults of the last
+# 20 rounds (a 20 MB buffer on fresh pages costs 5120 of them).
+_PROBE = textwrap.dedent("""
+    import resource, sys, torch
+    import texrelief
+    tuned = texrelief.tune_allocator(mmap_threshold=int(sys.argv[1]))
+    def rounds(k):
+        for _ in range(k):
+            bufs = [torch.ones(20 << 20, dtype=torch.uint8) for _ in range(3)]
+            del bufs
+    rounds(10)
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    rounds(20)
+    print(tuned, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+""")
+
+
+def _faults(mmap_threshold: int):
+    out = subprocess.run([sys.executable, "-c", _PROBE, str(mmap_threshold)], capture_output=True, text=True,
+                         timeout=120, check=True).stdout.split()
+    return out[0] == "True", int(out[1])
+
+
+@pytest.mark.skipif(not GLIBC, reason="glibc's malloc only")
+def test_tuned_process_reallocates_without_page_faults():
+    """Below the threshold (the default 32 MB) freed buffers are reused: no new page is touched;
+    above it (a 1 MB threshold) every buffer is a fresh mapping, so the probe does see faults."""
+    tuned, faults = _faults(32 << 20)
+    assert tuned
+    assert faults < 1000  # 20 rounds of 60 MB written: 307,200 pages if each were fresh
+    tuned_low, faults_low = _faults(1 << 20)
+    assert tuned_low
+    assert faults_low > 20 * 3 * 1000
+
+
+def test_bad_thresholds_are_named():
+    for kwargs, word in (({"mmap_threshold": -1}, "mmap_threshold"), ({"trim_threshold": 1.5}, "trim_threshold"),
+                         ({"mmap_threshold": 64 << 20}, "mmap_threshold"), ({"trim_threshold": 1 << 40}, "trim_threshold"),
+                         ({"mmap_threshold": True}, "mmap_threshold")):
+        with pytest.raises(TexreliefError, match=word):
+            tune_allocator(**kwargs)
+
+
+def test_tuning_can_be_turned_off_for_the_command(monkeypatch):
+    from texrelief import allocator
+    monkeypatch.setenv("TEXRELIEF_TUNE_ALLOCATOR", "0")
+    assert allocator.tune_allocator_unless_disabled() is False
