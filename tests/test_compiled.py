@@ -1,9 +1,9 @@
 """The opt-in ``torch.compile`` path gives the eager result (same pixels drawn, same values to rounding).
 
 Compilation takes tens of seconds on a small CPU machine, so this is one test over the stages a
-render compiles (rasterizer set-up, candidate tests, fine-grid cull, G-buffer, parallax and shadow
-marches, Phong) with two
-scenes that between them reach every compiled function.
+render compiles (rasterizer set-up, candidate tests, fine-grid cull, near-plane crossings,
+G-buffer, parallax and shadow marches, Phong) with three scenes that between them reach every
+compiled function and the int32 forms of the compiled CPU path.
 """
 import torch
 
@@ -16,7 +16,10 @@ def test_compiled_render_matches_eager():
     scenes = [Scene(material=stones, grid=12),  # coarse: boxes of several pixels
               Scene(material=stones, grid=90, normal="geometry",  # fine: the screen-space pre-test is on
                     parallax=Parallax(mode="occlusion", layers=8), shadows=Shadows(enabled=True))]
-    for scene in scenes:
+    # eyes a few hundredths above the surface: triangles cross the near plane (their own path)
+    near = Cameras.look_at([(0.0, 0.02, 0.3), (0.5, 0.05, -0.2)], [(0.0, 0.0, -1.0), (-1.0, 0.0, 0.0)], fov_y=70,
+                           width=48, height=40)
+    for scene, cams in [(s, cams) for s in scenes] + [(Scene(material=stones, grid=100), near)]:
         eager = render(scene, cams)
         comp = render(scene, cams, compile=True)
         assert eager.mask.any() and (~eager.mask).any()

@@ -309,7 +309,8 @@ def _rasterize_records(r0, r1, r2, view, tid, h: int, w: int, zbuf: torch.Tensor
     if cross.numel():  # rare: the box of the part in front of the near plane
         tri = torch.stack([r[_VX:_VW + 1, cross].t() for r in (r0, r1, r2)], 1)  # (C, 3, 3)
         cr0, cnr, cc0, cnc = _pixel_box(*_near_clipped_box(tri), h, w)
-        irec[:, cross] = torch.stack([irec[_TID, cross], view[cross] * (h * w) + cr0 * w + cc0, cr0, cc0, cnr, cnc])
+        irec[:, cross] = torch.stack([irec[_TID, cross], view[cross] * (h * w) + cr0 * w + cc0, cr0, cc0, cnr,
+                                      cnc]).to(irec.dtype)  # (int32 where the ids are, see rasterize_grid)
         cls[cross] = _classify(cnr, cnc, ok[cross])
     cls = cls.to(torch.uint8)  # sorting bytes is ~6x faster than int64
     counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
@@ -380,7 +381,7 @@ def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: tor
     start = 0
     box, ids = irec[_R0:], irec[:_R0]
     if _compile.enabled() and rec.device.type == "cpu" and k_all and zbuf.numel() < 2 ** 31 \
-            and int(irec[_TID].max()) < 2 ** 31:
+            and max(h, w) < 2 ** 24 and int(irec[_TID].max()) < 2 ** 31:
         # compiled on the CPU the dense blocks read the boxes as floats (exact: < 2^24) and the
         # ids as int32: Inductor's AVX2 code loads every integer vector through a stack buffer
         # (a store-forwarding stall) and emulates int64 compares and conversions lane by lane;
@@ -550,7 +551,8 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     lut = _class_table(hf.y.device)  # (an argument of the compiled calls: a cache lookup in them would be a guard)
     # compiled on the CPU the index arithmetic runs in int32 (see _draw_classes: Inductor's AVX2
     # code is slow on int64), so does the set-up's integer record
-    small = _compile.enabled() and hf.y.device.type == "cpu" and max(b * h * w, 2 * n * n, b * (n + 1) * (n + 1)) < 2 ** 31
+    small = _compile.enabled() and hf.y.device.type == "cpu" and max(b * h * w, 2 * b * n * n,
+                                                                     b * (n + 1) * (n + 1)) < 2 ** 31
     r1 = 0
     while r1 < n:
         r0, r1 = r1, min(n, r1 + rows)
