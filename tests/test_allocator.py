@@ -16,7 +16,10 @@ GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 _PROBE = textwrap.dedent("""
     import resource, sys, torch
     import texrelief
+    from texrelief.allocator import is_tuned
+    assert not is_tuned()
     tuned = texrelief.tune_allocator(mmap_threshold=int(sys.argv[1]))
+    assert is_tuned() == tuned
     def rounds(k):
         for _ in range(k):
             bufs = [torch.ones(20 << 20, dtype=torch.uint8) for _ in range(3)]

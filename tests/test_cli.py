@@ -1,6 +1,7 @@
 """The texrelief command: outputs as SCENE.md says, exit status 2 and no partial output on bad input."""
 import json
 import os
+import platform
 import subprocess
 import sys
 
@@ -116,6 +117,9 @@ def test_bench_prints_views_per_second():
     r = run("bench", "--quick", "--rounds", "1", "--threads", "1", "--case", "default")
     assert r.returncode == 0, r.stderr
     assert "torch" in r.stdout and "threads" in r.stdout and "commit" in r.stdout
+    # the command keeps freed buffers (texrelief.tune_allocator) where the C library is glibc
+    glibc = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+    assert ("allocator tuned" if glibc else "allocator default") in r.stdout
     line = [l for l in r.stdout.splitlines() if l.strip().startswith("default")][0]
     assert float(line.split()[1]) > 0 and "views/s" in line
     assert run("bench", "--rounds", "0").returncode == 2

@@ -68,6 +68,11 @@ def tune_allocator(mmap_threshold: int = MAX_MMAP_THRESHOLD, trim_threshold: int
     return ok
 
 
+def is_tuned() -> bool:
+    """Whether :func:`tune_allocator` has been applied in this process."""
+    return any(_applied.values())
+
+
 def tune_allocator_unless_disabled() -> bool:
     """:func:`tune_allocator` with its defaults, unless ``TEXRELIEF_TUNE_ALLOCATOR=0`` (the
     ``texrelief`` command and the benchmarks call this)."""
