@@ -32,9 +32,13 @@ def maybe_compiled(fn):
     return wrapper
 
 
-def enabled() -> bool:
-    """Whether the :func:`maybe_compiled` functions run compiled now."""
-    return _state["enabled"]
+def int32_on_cpu(device, *sizes: int) -> bool:
+    """Whether the compiled functions should get their integer inputs as int32 (or floats): they
+    run compiled, on a CPU, and every index below ``max(sizes)`` fits in 31 bits. Inductor's AVX2
+    code loads every integer vector through a stack buffer (at::vec's ``loadu(ptr, count)`` has
+    no full-vector path: a store-forwarding stall) and emulates int64 compares and conversions
+    lane by lane; its float loads are plain."""
+    return _state["enabled"] and torch.device(device).type == "cpu" and max(sizes) < 2 ** 31
 
 
 @contextlib.contextmanager

@@ -62,10 +62,9 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
             torch.cuda.synchronize(device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or platform.machine())
     from .allocator import is_tuned
-    tuned = is_tuned()
     out(f"texrelief bench: device {device} ({name}), {torch.get_num_threads()} threads, torch {torch.__version__}, "
         f"commit {_commit()}, {'compiled' if compile else 'eager'}{', quick' if quick else ''}, "
-        f"allocator {'tuned' if tuned else 'default'}")
+        f"allocator {'tuned' if is_tuned() else 'default'}")
     results = {}
     for case in cases or list(CASES):
         scene, cams, kwargs = _case(case, device, quick)

@@ -135,8 +135,7 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     dx, dy = cams.pixel_offset
     # the two halves of the keys: triangle id and the rasterizer's depth bits
     tid, zbits = key & 0xFFFFFFFF, key >> 32
-    if _compile.enabled() and zbuf.device.type == "cpu" and max(zbuf.numel(), hf.y.numel(), 2 * hf.n * hf.n) < 2 ** 31:
-        # compiled on the CPU, in int32 (see raster._draw_classes: Inductor's AVX2 code is slow on int64)
+    if _compile.int32_on_cpu(zbuf.device, zbuf.numel(), hf.y.numel(), 2 * hf.n * hf.n):  # compiled, CPU: int32
         index, view, tid, zbits = (x.to(torch.int32) for x in (index, view, tid, zbits))
     tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, tid, zbits, view, pv, hf.y.reshape(-1), vn, hf.n,
                                                     hf.y.shape[0] > 1, h, w, float(dx), float(dy), derivatives)

@@ -380,12 +380,11 @@ def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: tor
     k_all = rec.shape[1]
     start = 0
     box, ids = irec[_R0:], irec[:_R0]
-    if _compile.enabled() and rec.device.type == "cpu" and k_all and zbuf.numel() < 2 ** 31 \
-            and max(h, w) < 2 ** 24 and int(irec[_TID].max()) < 2 ** 31:
+    if k_all and max(h, w) < 2 ** 24 and _compile.int32_on_cpu(rec.device, zbuf.numel()) \
+            and (irec.dtype == torch.int32 or int(irec[_TID].max()) < 2 ** 31):
         # compiled on the CPU the dense blocks read the boxes as floats (exact: < 2^24) and the
-        # ids as int32: Inductor's AVX2 code loads every integer vector through a stack buffer
-        # (a store-forwarding stall) and emulates int64 compares and conversions lane by lane;
-        # its float loads are plain (2x on these tests on an AVX2-only CPU)
+        # ids as int32 (2x on these tests on an AVX2-only CPU; an int32 record, from
+        # rasterize_grid, already fits)
         box, ids = box.to(rec.dtype), ids.to(torch.int32)
     for c, cnt in enumerate(counts[:_LARGE + 1]):
         a, b = max(start, first), min(start + cnt, first + k_all)
@@ -549,10 +548,8 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     # the screen-space pre-test pays where triangles are about a pixel or smaller
     pretest = 2 * n * n >= h * w // 2
     lut = _class_table(hf.y.device)  # (an argument of the compiled calls: a cache lookup in them would be a guard)
-    # compiled on the CPU the index arithmetic runs in int32 (see _draw_classes: Inductor's AVX2
-    # code is slow on int64), so does the set-up's integer record
-    small = _compile.enabled() and hf.y.device.type == "cpu" and max(b * h * w, 2 * b * n * n,
-                                                                     b * (n + 1) * (n + 1)) < 2 ** 31
+    # compiled on the CPU the index arithmetic runs in int32, so does the set-up's integer record
+    small = _compile.int32_on_cpu(hf.y.device, b * h * w, 2 * b * n * n, b * (n + 1) * (n + 1))
     r1 = 0
     while r1 < n:
         r0, r1 = r1, min(n, r1 + rows)
