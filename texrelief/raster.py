@@ -400,7 +400,7 @@ def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: tor
         for k0 in range(a, b, per):
             k1 = min(k0 + per, b)
             pix, key = _dense_keys(rec[:, k0:k1], box[:, k0:k1], ids[:, k0:k1], bh, bw, h, w, zbuf.numel())[:2]
-            zbuf.scatter_reduce_(0, pix, key, reduce="amin")
+            zbuf.scatter_reduce_(0, pix.view(-1), key.view(-1), reduce="amin")
 
 
 def _edge_values(a, b, c, px, py):
@@ -421,8 +421,11 @@ def _keys(depth, tid, inside):
 
 @maybe_compiled
 def _dense_keys(rec, box, ids, bh: int, bw: int, h: int, w: int, size: int):
-    """Pixel indices and z-buffer keys of the ``bh x bw`` blocks at each box's corner (``EMPTY``
-    where not covered: scattering every candidate is cheaper than compacting the covered ones).
+    """Pixel indices and z-buffer keys ``(bh, bw, K)`` of the ``bh x bw`` blocks at each box's
+    corner (``EMPTY`` where not covered: scattering every candidate is cheaper than compacting the
+    covered ones). The caller flattens them: flattened in here, Inductor computes the indices in
+    one scalar loop over the flat index, with three 64-bit divisions per candidate to recover
+    (row, column, triangle) — 2x the cost of the whole block test on these CPUs.
 
     ``box`` holds the rows ``_R0 .. _NC`` of the integer record, ``ids`` the rows ``_TID, _PIX``:
     int64 both, or (compiled on the CPU, see :func:`_draw_classes`) float and int32, which give
@@ -455,8 +458,8 @@ def _dense_keys(rec, box, ids, bh: int, bw: int, h: int, w: int, size: int):
         inside = inside & (depth >= NEAR) & (depth <= FAR)
         hi = torch.where(inside, depth.view(torch.int32), EMPTY >> 32)
         lo = torch.where(inside, ids[_TID], -1).to(torch.int64) & 0xFFFFFFFF
-        return pix.view(-1).to(torch.int64), ((hi.to(torch.int64) << 32) | lo).view(-1), ax, byc
-    return pix.view(-1), _keys(depth, ids[_TID], inside).view(-1), ax, byc
+        return pix.to(torch.int64), (hi.to(torch.int64) << 32) | lo, ax, byc
+    return pix, _keys(depth, ids[_TID], inside), ax, byc
 
 
 @maybe_compiled
