@@ -63,11 +63,13 @@ def uv_to_grid(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """grid_sample coordinates (align_corners=False) of ``uv`` in a wrap-padded h x w map."""
     # texel coordinate in the padded map: column x = u*w - 0.5 + 1, row y = (1 - v)*h - 0.5 + 1;
     # grid_sample (align_corners=False) reads coordinate g at texel ((g + 1) * size - 1) / 2
-    if torch.compiler.is_compiling():  # the same values, as one broadcast expression (~3x faster compiled)
+    if torch.compiler.is_compiling():
+        # the same values, the columns stacked: Inductor then loops over the points and writes both
+        # columns; as one broadcast expression over (..., 2) it vectorised the length-2 dimension
+        # (a partial vector load per point: 4.5x slower)
         f = uv - torch.floor(uv)
-        sign = torch.tensor([1.0, -1.0], dtype=uv.dtype, device=uv.device)
-        size = torch.tensor([float(w), float(h)], dtype=uv.dtype, device=uv.device)
-        return ((sign * f + (1 - sign) / 2) * size + 1) * (2 / (size + 2)) - 1
+        u, v = f[..., 0], f[..., 1]
+        return torch.stack([(u * w + 1) * (2.0 / (w + 2)) - 1, ((1 - v) * h + 1) * (2.0 / (h + 2)) - 1], -1)
     u = uv[..., 0]
     v = uv[..., 1]
     u = u - torch.floor(u)
