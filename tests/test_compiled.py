@@ -74,3 +74,27 @@ def test_compiled_fine_grid_zbuffer_is_the_generic_paths():
     assert torch.equal(eager, ref) and torch.equal(got, ref)
     assert (ref != torch.iinfo(torch.int64).max).sum() > 2000
     assert n_compiled < 0.9 * n_eager  # the lines of centres were culled
+
+
+def test_compiled_functions_keep_more_variants_than_dynamos_default():
+    """A compiled function gets a variant per thread count, integer dtype, None-or-tensor argument
+    and 0/1 size Dynamo specialises on; past Dynamo's default limit of 8 it would run the new ones
+    eagerly for the rest of the process. Ten ranks of uv_to_grid's input all run compiled
+    (each call's graph is counted by Dynamo) and give the eager values."""
+    import pytest
+    from torch._dynamo.utils import counters
+
+    from texrelief._compile import RECOMPILE_LIMIT, compiling
+    from texrelief.sampling import uv_to_grid
+    assert RECOMPILE_LIMIT > 8
+    torch._dynamo.reset()  # (no variant compiled by an earlier test)
+    g = torch.Generator().manual_seed(1)
+    before = counters["stats"]["unique_graphs"]
+    with compiling(True):
+        for rank in range(1, 11):
+            uv = torch.rand((2,) * (rank - 1) + (3, 2), generator=g) * 3 - 1
+            assert torch.allclose(uv_to_grid(uv, 8, 5), uv_to_grid.eager(uv, 8, 5), atol=1e-6), rank
+    compiled = counters["stats"]["unique_graphs"] - before
+    if compiled == 0:
+        pytest.skip("this torch does not count compiled graphs")
+    assert compiled == 10

@@ -11,11 +11,19 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import inspect
 
 import torch
 
 _state = {"enabled": False}
 _compiled: dict = {}
+#: compiled variants kept per function (Dynamo's default, 8, is global). A function legitimately
+#: gets one per thread count (Inductor's code is built for it), integer dtype, None-or-tensor
+#: argument and 0/1 size or offset that Dynamo specialises on: one process rendering the default
+#: scene, each parallax mode and a fine grid at 1 and 2 threads and three image sizes reaches 8
+#: for several of them, and past the limit Dynamo runs the new variants eagerly, for good
+RECOMPILE_LIMIT = 64
+_LIMIT_KW = "recompile_limit" in inspect.signature(torch.compile).parameters  # (torch >= 2.13)
 
 
 def maybe_compiled(fn):
@@ -26,7 +34,8 @@ def maybe_compiled(fn):
             return fn(*args, **kwargs)
         c = _compiled.get(fn)
         if c is None:
-            c = _compiled[fn] = torch.compile(fn, dynamic=True)
+            kw = {"recompile_limit": RECOMPILE_LIMIT} if _LIMIT_KW else {}
+            c = _compiled[fn] = torch.compile(fn, dynamic=True, **kw)
         return c(*args, **kwargs)
     wrapper.eager = fn
     return wrapper
@@ -46,7 +55,12 @@ def compiling(enabled: bool = True):
     """Within this block the :func:`maybe_compiled` functions run compiled (when ``enabled``)."""
     prev = _state["enabled"]
     _state["enabled"] = bool(enabled)
+    # older torch has no per-function limit: raise the global one while texrelief's compiled
+    # functions run (read when a call misses every variant, i.e. inside this block)
+    limit = contextlib.nullcontext() if _LIMIT_KW or not enabled else \
+        torch._dynamo.config.patch(cache_size_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.cache_size_limit))
     try:
-        yield
+        with limit:
+            yield
     finally:
         _state["enabled"] = prev
