@@ -2,10 +2,11 @@
 
 The functions decorated with :func:`maybe_compiled` run eagerly unless a render
 asks for compilation (``render(..., compile=True)``, ``texrelief render
---compile``); then each is compiled once with ``dynamic=True`` (no recompile for
-new sizes). The first compiled call costs seconds to a minute (Inductor keeps
-an on-disk cache, so later processes start faster); eager stays the default
-so that a first ``texrelief render`` is quick.
+--compile``); then each is compiled with ``dynamic=True`` (no recompile for new
+sizes; one variant per thread count, dtype or None-or-tensor argument, up to
+:data:`RECOMPILE_LIMIT` of them). The first compiled call costs seconds to a
+minute (Inductor keeps an on-disk cache, so later processes start faster); eager
+stays the default so that a first ``texrelief render`` is quick.
 """
 from __future__ import annotations
 
