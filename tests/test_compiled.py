@@ -98,3 +98,18 @@ def test_compiled_functions_keep_more_variants_than_dynamos_default():
     if compiled == 0:
         pytest.skip("this torch does not count compiled graphs")
     assert compiled == 10
+
+
+def test_older_torch_gets_the_limit_raised_inside_compiling(monkeypatch):
+    """Where torch.compile takes no recompile_limit (torch < 2.13), compiling() raises Dynamo's
+    global limit to RECOMPILE_LIMIT for its block only, and leaves it alone when not compiling."""
+    import torch._dynamo
+
+    from texrelief import _compile
+    monkeypatch.setattr(_compile, "_LIMIT_KW", False)
+    before = torch._dynamo.config.cache_size_limit
+    with _compile.compiling(True):
+        assert torch._dynamo.config.cache_size_limit >= _compile.RECOMPILE_LIMIT > before
+    assert torch._dynamo.config.cache_size_limit == before
+    with _compile.compiling(False):
+        assert torch._dynamo.config.cache_size_limit == before

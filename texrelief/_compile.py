@@ -58,8 +58,10 @@ def compiling(enabled: bool = True):
     _state["enabled"] = bool(enabled)
     # older torch has no per-function limit: raise the global one while texrelief's compiled
     # functions run (read when a call misses every variant, i.e. inside this block)
-    limit = contextlib.nullcontext() if _LIMIT_KW or not enabled else \
-        torch._dynamo.config.patch(cache_size_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.cache_size_limit))
+    limit = contextlib.nullcontext()
+    if enabled and not _LIMIT_KW:
+        import torch._dynamo  # (not imported by ``import torch`` in every version)
+        limit = torch._dynamo.config.patch(cache_size_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.cache_size_limit))
     try:
         with limit:
             yield
