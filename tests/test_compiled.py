@@ -113,3 +113,16 @@ def test_older_torch_gets_the_limit_raised_inside_compiling(monkeypatch):
     assert torch._dynamo.config.cache_size_limit == before
     with _compile.compiling(False):
         assert torch._dynamo.config.cache_size_limit == before
+
+
+def test_compiled_float64_render_matches_eager():
+    """dtype=float64 compiled takes the same int32 paths on the CPU (the z-buffer keys are built
+    from the float32 bits of the depth either way) and draws what eager draws."""
+    scene = Scene(material=Material.preset("stones", size=32), grid=12)
+    cams = Cameras.orbit(2, elevation=35.0, distance=2.8, width=24, height=20)
+    eager = render(scene, cams, dtype=torch.float64)
+    comp = render(scene, cams, dtype=torch.float64, compile=True)
+    assert comp.rgb.dtype == torch.float64 and eager.mask.any()
+    assert torch.equal(comp.mask, eager.mask)
+    for f in ("rgb", "depth", "normal", "uv"):
+        assert torch.allclose(getattr(comp, f), getattr(eager, f), atol=1e-9), f

@@ -412,9 +412,17 @@ def _edge_values(a, b, c, px, py):
 
 def _keys(depth, tid, inside):
     """z-buffer keys ``(float32_bits(depth) << 32) | tid``, ``EMPTY`` (never wins) where not
-    ``inside`` or outside [near, far] (arithmetic, not ``where``: that is ~10x slower on CPUs)."""
+    ``inside`` or outside [near, far] (arithmetic, not ``where``: that is ~10x slower on CPUs).
+
+    With int32 ids (compiled on the CPU, see :func:`_draw_classes`) the same keys are built from
+    their 32-bit halves: Inductor's AVX2 code emulates the int64 arithmetic lane by lane."""
     inside = inside & (depth >= NEAR) & (depth <= FAR)
-    key = (depth.to(torch.float32).view(torch.int32).to(torch.int64) << 32) | tid
+    bits = depth.to(torch.float32).view(torch.int32)
+    if tid.dtype == torch.int32:
+        hi = torch.where(inside, bits, EMPTY >> 32)
+        lo = torch.where(inside, tid, -1).to(torch.int64) & 0xFFFFFFFF
+        return (hi.to(torch.int64) << 32) | lo
+    key = (bits.to(torch.int64) << 32) | tid
     # a drawn key is >= 0, so key | EMPTY == EMPTY; & EMPTY clears the sign of NaN depths' bits
     return (key | (~inside).to(torch.int64) * EMPTY) & EMPTY
 
@@ -453,13 +461,7 @@ def _dense_keys(rec, box, ids, bh: int, bw: int, h: int, w: int, size: int):
     # ax and byc are returned too: compiled, Inductor then stores them once and its loop over the
     # candidates reads them, instead of recomputing the pixel centres for each candidate and edge
     # (1.3x on these candidate tests, 0.5 ms per view of the default scene on one thread)
-    depth = rec[_ADET] / e[3]
-    if ids.dtype == torch.int32:  # the same keys as _keys, from 32-bit halves
-        inside = inside & (depth >= NEAR) & (depth <= FAR)
-        hi = torch.where(inside, depth.view(torch.int32), EMPTY >> 32)
-        lo = torch.where(inside, ids[_TID], -1).to(torch.int64) & 0xFFFFFFFF
-        return pix.to(torch.int64), (hi.to(torch.int64) << 32) | lo, ax, byc
-    return pix, _keys(depth, ids[_TID], inside), ax, byc
+    return pix.to(torch.int64), _keys(rec[_ADET] / e[3], ids[_TID], inside), ax, byc
 
 
 @maybe_compiled
