@@ -63,20 +63,17 @@ def uv_to_grid(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """grid_sample coordinates (align_corners=False) of ``uv`` in a wrap-padded h x w map."""
     # texel coordinate in the padded map: column x = u*w - 0.5 + 1, row y = (1 - v)*h - 0.5 + 1;
     # grid_sample (align_corners=False) reads coordinate g at texel ((g + 1) * size - 1) / 2
-    if torch.compiler.is_compiling():
-        # the same values, the columns stacked: Inductor then loops over the points and writes both
-        # columns; as one broadcast expression over (..., 2) it vectorised the length-2 dimension
-        # (a partial vector load per point: 4.5x slower)
-        f = uv - torch.floor(uv)
-        u, v = f[..., 0], f[..., 1]
-        return torch.stack([(u * w + 1) * (2.0 / (w + 2)) - 1, ((1 - v) * h + 1) * (2.0 / (h + 2)) - 1], -1)
     u = uv[..., 0]
     v = uv[..., 1]
-    u = u - torch.floor(u)
-    v = v - torch.floor(v)
+    gx = ((u - torch.floor(u)) * w + 1) * (2.0 / (w + 2)) - 1
+    gy = ((1 - (v - torch.floor(v))) * h + 1) * (2.0 / (h + 2)) - 1
+    if torch.compiler.is_compiling():
+        # compiled, the columns stacked: Inductor loops over the points and writes both columns
+        # (a broadcast over (..., 2) instead vectorised the length-2 dimension: 4.5x slower)
+        return torch.stack([gx, gy], -1)
     grid = torch.empty(u.shape + (2,), dtype=u.dtype, device=u.device)  # interleaved, as grid_sample reads it
-    grid[..., 0] = (u * w + 1) * (2.0 / (w + 2)) - 1  # (column writes: ~4x faster than torch.stack(..., -1))
-    grid[..., 1] = ((1 - v) * h + 1) * (2.0 / (h + 2)) - 1
+    grid[..., 0] = gx  # (eager, column writes: ~4x faster than torch.stack(..., -1))
+    grid[..., 1] = gy
     return grid
 
 
