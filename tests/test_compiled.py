@@ -26,6 +26,28 @@ def test_compiled_render_matches_eager():
         assert torch.equal(comp.mask, eager.mask)
         for f in ("rgb", "depth", "position", "normal", "uv"):
             assert torch.allclose(getattr(comp, f), getattr(eager, f), atol=1e-4), f
+    _assert_no_float_inputs_built_per_call()
+
+
+def _assert_no_float_inputs_built_per_call():
+    """Dynamo makes each Python float a compiled function reads from a global, a default argument
+    or an argument a tensor input, built again at every call (``torch._as_tensor_fullprec`` in the
+    code it runs before the graph): ~25 us per float and call. The functions called many times a
+    render (the rasterizer's blocks, the parallax layers) read none; only shading and the G-buffer,
+    called once a chunk, take floats (material constants and pixel offsets)."""
+    from torch._dynamo.eval_frame import _debug_get_cache_entry_list
+
+    from texrelief._compile import _compiled
+    once_a_chunk = {"shade_pixels", "phong", "_surface"}
+    seen = 0
+    for fn in _compiled:
+        entries = _debug_get_cache_entry_list(fn.__code__)
+        seen += len(entries)
+        if fn.__name__ in once_a_chunk:
+            continue
+        for e in entries:
+            assert "_as_tensor_fullprec" not in e.code.co_names, fn.__qualname__
+    assert seen >= 10  # (the three scenes reach every compiled function)
 
 
 def test_compiled_floordiv_is_exact():

@@ -42,6 +42,11 @@ def maybe_compiled(fn):
     return wrapper
 
 
+def active() -> bool:
+    """Whether the :func:`maybe_compiled` functions run compiled now (inside :func:`compiling`)."""
+    return _state["enabled"]
+
+
 def int32_on_cpu(device, *sizes: int) -> bool:
     """Whether the compiled functions should get their integer inputs as int32 (or floats): they
     run compiled, on a CPU, and every index below ``max(sizes)`` fits in 31 bits. Inductor's AVX2

@@ -14,6 +14,7 @@ from typing import Callable
 
 import torch
 
+from . import _compile
 from ._compile import maybe_compiled
 from .sampling import _offset_grid
 from .shading import normalize3, stack_last, take_rows
@@ -105,6 +106,12 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         # a 0-d tensor: torch.compile would specialise on a Python float, once per layer
         return torch.full((), 1.0 - k / n, dtype=uv.dtype, device=uv.device) * scale
 
+    # compiled, the hit test gets the scale and tolerance as 0-d tensors of the dtype (the values
+    # eager's Python floats are rounded to): Dynamo makes a Python float a tensor input that it
+    # builds at every call, i.e. every layer
+    r_scale, r_tol = scale, tol
+    if _compile.active() and not isinstance(scale, torch.Tensor):
+        r_scale, r_tol = (torch.tensor(v, dtype=uv.dtype, device=uv.device) for v in (scale, tol))
     hk = ray_height(0, w_n)
     for k in range(n + 1):
         if grid is not None:
@@ -117,7 +124,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         shrinks = compact and k % COMPACT_EVERY == COMPACT_EVERY - 1
         hk_next = ray_height(k + 1, w_n) if k < n else None
         nxt = (w_uv, w_d, hk_next, w_height.pm.h, w_height.pm.w) if ahead and k < n and not shrinks else None
-        gap, new, found, w_h, w_gp, w_gh, grid = _record_hit(hk, surf, scale, tol, k == n, force, found, w_h,
+        gap, new, found, w_h, w_gp, w_gh, grid = _record_hit(hk, surf, r_scale, r_tol, k == n, force, found, w_h,
                                                              gap_prev, w_gp, w_gh, nxt)
         hk = hk_next
         if k == 0:
@@ -178,7 +185,7 @@ def _write_back(idx, full, part):
 
 
 @maybe_compiled
-def _record_hit(hk, surf, scale, tol: float, last: bool, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit,
+def _record_hit(hk, surf, scale, tol, last: bool, force, found, h_hit, gap_prev, gap_at_prev, gap_at_hit,
                 nxt=None):
     """One sample of the march: the gap ``H_k - s h``, the hit test (forced at the base, or where
     ``force`` is 1), and the records of the first hit. Flags are 0 / 1 floats: each record is

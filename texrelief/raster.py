@@ -29,7 +29,7 @@ import torch
 
 from . import _compile
 from ._compile import maybe_compiled
-from .cameras import FAR, NEAR, pixel_centre_ndc
+from .cameras import NEAR, pixel_centre_ndc
 from .grid import Heightfield, lattice_block, lattice_clip_planar
 
 EMPTY = torch.iinfo(torch.int64).max
@@ -85,8 +85,27 @@ def _near_clipped_box(tri: torch.Tensor):
             torch.cat(hi_y, -1).amax(-1))
 
 
-#: margin (pixels) that keeps centres on a box's edge inside it; the edge functions decide exactly
-_BOX_EPS = 1e-3
+# The compiled functions hold their float constants as literals: NEAR and FAR through the helpers
+# below, the box and pre-test margins and the pixel offsets where they are used. Under
+# torch.compile(dynamic=True), Dynamo makes every float it reads from a global (or from a default
+# argument) a tensor input of the graph, built again at each call: ~25 us per float and call on
+# these CPUs, and a render of the default scene makes ~130 compiled calls that read 2-4 of them.
+# A literal is a constant of the graph. tests/test_raster.py checks the helpers against NEAR and
+# FAR; tests/test_compiled.py that no such input is left.
+
+def _front(w):
+    """``w >= NEAR``: in front of the near plane (or on it)."""
+    return w >= 0.01
+
+
+def _behind(w):
+    """``w < NEAR`` (not ``~_front(w)``: both are False for NaN)."""
+    return w < 0.01
+
+
+def _depth_in_range(depth):
+    """``NEAR <= depth <= FAR``."""
+    return (depth >= 0.01) & (depth <= 100.0)
 
 
 def _pixel_coords(xn, yn, h: int, w: int):
@@ -96,9 +115,9 @@ def _pixel_coords(xn, yn, h: int, w: int):
 
 
 def _centre_span(f, n: int):
-    """The first and last pixel centre at or after / at or before pixel coordinate ``f`` (a small
-    margin keeps centres on the line; the edge functions decide exactly), clamped to [-1, n]."""
-    return torch.ceil((f - _BOX_EPS).clamp(-1, n)), torch.floor((f + _BOX_EPS).clamp(-1, n))
+    """The first and last pixel centre at or after / at or before pixel coordinate ``f`` (a margin
+    of 1e-3 pixel keeps centres on the line; the edge functions decide exactly), clamped to [-1, n]."""
+    return torch.ceil((f - 1e-3).clamp(-1, n)), torch.floor((f + 1e-3).clamp(-1, n))
 
 
 def _pixel_box(xmin, xmax, ymin, ymax, h: int, w: int):
@@ -137,8 +156,8 @@ def _vertex_records(x, y, ww, h: int, w: int):
     kernels vectorise along the innermost dimension only, so every per-triangle and
     per-candidate tensor here keeps the triangles innermost.
     """
-    back = (ww < NEAR).to(x.dtype)  # 1 behind the near plane (arithmetic, not torch.where: ~10x cheaper)
-    ws = ww.clamp(min=NEAR)  # = w in front
+    back = _behind(ww).to(x.dtype)  # 1 behind the near plane (arithmetic, not torch.where: ~10x cheaper)
+    ws = ww.clamp(min=0.01)  # = w in front (NEAR)
     fx, fy = _pixel_coords(x / ws, y / ws, h, w)
     (clo, chi), (rlo, rhi) = _centre_span(fx, w), _centre_span(fy, h)
     # behind: pushed past the image, so that min/max over a triangle's corners ignore them
@@ -230,7 +249,7 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     tiny = -torch.finfo(dt).tiny
     for a, b in zip(ea, eb):  # the tie rule: e_k >= 0 on left/top edges
         rows.append(((a > 0) | ((a == 0) & (b > 0))).to(dt) * tiny)
-    front_any = (r0[_VW] >= NEAR) | (r1[_VW] >= NEAR) | (r2[_VW] >= NEAR)
+    front_any = _front(r0[_VW]) | _front(r1[_VW]) | _front(r2[_VW])
     ok = (det != 0) & torch.isfinite(det) & front_any
     rows.append(1 / ok.to(dt) - 1)  # S > 0, or S > inf (never) for a triangle that is not ok
     rows.append(det.abs().to(dt))
@@ -416,7 +435,7 @@ def _keys(depth, tid, inside):
 
     With int32 ids (compiled on the CPU, see :func:`_draw_classes`) the same keys are built from
     their 32-bit halves: Inductor's AVX2 code emulates the int64 arithmetic lane by lane."""
-    inside = inside & (depth >= NEAR) & (depth <= FAR)
+    inside = inside & _depth_in_range(depth)
     bits = depth.to(torch.float32).view(torch.int32)
     if tid.dtype == torch.int32:
         hi = torch.where(inside, bits, EMPTY >> 32)
@@ -446,7 +465,8 @@ def _dense_keys(rec, box, ids, bh: int, bw: int, h: int, w: int, size: int):
     r0, c0, nr, nc = (box[i - _R0] for i in (_R0, _C0, _NR, _NC))
     dc = torch.arange(bw, device=dev, dtype=box.dtype)[:, None]
     dr = torch.arange(bh, device=dev, dtype=box.dtype)[:, None]
-    px, py = pixel_centre_ndc(c0 + dc, r0 + dr, w, h, dt)  # (integers below 2^24 are exact floats)
+    # (integers below 2^24 are exact floats; the offsets as literals, see _front)
+    px, py = pixel_centre_ndc(c0 + dc, r0 + dr, w, h, dt, 0.0, 0.0)
     nan = torch.full((), float("nan"), dtype=dt, device=dev)
     px = torch.where(dc < nc, px, nan)  # (bw, K)
     py = torch.where(dr < nr, py, nan)  # (bh, K)
@@ -467,7 +487,7 @@ def _dense_keys(rec, box, ids, bh: int, bw: int, h: int, w: int, size: int):
 @maybe_compiled
 def _large_keys(rec, irec, k, rows, cols, h: int, w: int):
     """Pixel indices and z-buffer keys of the covered candidates ``(k, rows, cols)`` (triangle, pixel)."""
-    px, py = pixel_centre_ndc(cols, rows, w, h, rec.dtype)
+    px, py = pixel_centre_ndc(cols, rows, w, h, rec.dtype, 0.0, 0.0)  # (literals: see _front)
     r = rec.index_select(1, k)
     e = _edge_values(r[_A], r[_B], r[_C], px, py)  # (4, N)
     gt = e > r[_THR]
@@ -663,11 +683,6 @@ def _classes_at(src, q, lut, n: int, nrows: int, w: int, h: int):
     return torch.stack(_grid_classes.eager(*(src.index_select(1, c) for c in corners), lut, w, h, True))
 
 
-#: relative margin of the screen-space pre-test of :func:`_grid_classes` (the exact test decides
-#: everything within it)
-_PRETEST_MARGIN = 1e-3
-
-
 def _class_table(device) -> torch.Tensor:
     """``(3 * 18 * 18,)`` uint8: the class of a triangle by (state, box columns, box rows), columns
     and rows clamped to [0, 17]; state 0: all corners in front, 1: dropped, 2: crossing the
@@ -701,7 +716,7 @@ def _quad_keep(vrec: torch.Tensor, w: int, h: int) -> torch.Tensor:
         a, b, c, d = corners(row)
         return torch.maximum(torch.maximum(a, b), torch.maximum(c, d))
 
-    f = [x >= NEAR for x in corners(_VW)]
+    f = [_front(x) for x in corners(_VW)]
     front_all = f[0] & f[1] & f[2] & f[3]
     front_any = f[0] | f[1] | f[2] | f[3]
     box = (hi(_CHI).clamp(max=w - 1) >= lo(_CLO).clamp(min=0)) & (hi(_RHI).clamp(max=h - 1) >= lo(_RLO).clamp(min=0))
@@ -731,7 +746,7 @@ def _grid_classes(v00, v01, v10, v11, lut, w: int, h: int, pretest: bool = True)
     out = []
     for k in ((0, 1, 2), (1, 3, 2)):  # the corners of half 0 and half 1
         a, b, c = (vs[m] for m in k)
-        fa, fb, fc = a[_VW] >= NEAR, b[_VW] >= NEAR, c[_VW] >= NEAR
+        fa, fb, fc = _front(a[_VW]), _front(b[_VW]), _front(c[_VW])
         f_all = fa & fb & fc
         cross = (fa | fb | fc) & ~f_all
         c0, c1, r0, r1 = _corner_span(a, b, c)
@@ -773,7 +788,8 @@ def _outside_line_box(a, b, c, c0, r0, nc, nr, line: int):
         pos = neg = None
         for u, v in ((0, 1), (1, 2), (2, 0)):  # the centre clearly on both sides of some edges: outside
             e = dx[u] * dy[v] - dy[u] * dx[v]
-            m = _PRETEST_MARGIN * size[u] * size[v]
+            # relative margin 1e-3 (the exact test decides everything within it)
+            m = 1e-3 * size[u] * size[v]
             p, q = e > m, e < -m
             pos, neg = (p, q) if pos is None else (pos | p, neg | q)
         outside = pos & neg

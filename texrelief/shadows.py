@@ -43,6 +43,7 @@ from typing import Callable
 
 import torch
 
+from . import _compile
 from ._checks import TexreliefError
 from ._compile import maybe_compiled
 from .parallax import COMPACT_EVERY, COMPACT_FRACTION, _write_back, inside_unit_square
@@ -160,11 +161,17 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
     w = [uv, step_uv, h0, step_h, nf, nf.reciprocal(), above.to(dt), torch.zeros_like(h0), torch.zeros_like(h0)]
     fetch = height_fetch
     at_offset = getattr(height_fetch, "at_offset", None)
+    # compiled, the samples get the scale, tolerance and 1 / scale as 0-d tensors of the dtype (the
+    # values eager's Python floats are rounded to): Dynamo makes a Python float a tensor input that
+    # it builds at every call, i.e. every sample
+    consts = (scale, tol, inv_scale)
+    if _compile.active() and not any(isinstance(v, torch.Tensor) for v in consts):
+        consts = tuple(torch.tensor(float(v), dtype=dt, device=dev) for v in consts)
     for k in range(1, kmax + 1):
         k_t = torch.full((), float(k), dtype=dt, device=dev)  # (a 0-d tensor: compiled code would specialise on k)
         w_uv, w_step_uv = w[0], w[1]
         surf = at_offset(w_uv, k_t, w_step_uv) if at_offset is not None else fetch(w_uv + k_t * w_step_uv)
-        w[7], w[8] = _shadow_sample(surf, *w, k_t, scale, tol, inv_scale)
+        w[7], w[8] = _shadow_sample(surf, *w, k_t, *consts)
         if not compact or k % COMPACT_EVERY or k == kmax:
             continue
         done = _finished(*w[:2], w[4], w[6], w[8], k_t, hard)
@@ -191,7 +198,7 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
 
 
 @maybe_compiled
-def _shadow_sample(surf, uv, step_uv, h0, step_h, nf, inv_nf, above, worst, under, k, scale, tol: float,
+def _shadow_sample(surf, uv, step_uv, h0, step_h, nf, inv_nf, above, worst, under, k, scale, tol,
                    inv_scale: float):
     """Sample ``k`` (a 0-d float) of the shadow march: the penetration of the rays (``surf (N, 1)``
     the height map at ``uv + k step_uv``) and the new ``worst`` and ``under``. Flags are 0 / 1
