@@ -312,13 +312,14 @@ def test_near_and_far_literals_of_the_compiled_functions_are_near_and_far():
     every compiled call a tensor built from it): they compare exactly as the constants do, at
     them and one ulp (of float32 and float64) either side."""
     from texrelief.cameras import FAR, NEAR
-    from texrelief.raster import _behind, _depth_in_range, _front
+    from texrelief.raster import _behind, _clamped_to_near, _depth_in_range, _front
     for dt in (torch.float32, torch.float64):
         def around(v):
             t = torch.tensor(v, dtype=dt)
             return torch.stack([torch.nextafter(t, t - 1), t, torch.nextafter(t, t + 1), t * float("nan")])
         w = around(NEAR)
         assert torch.equal(_front(w), w >= NEAR) and torch.equal(_behind(w), w < NEAR)
+        torch.testing.assert_close(_clamped_to_near(w), w.clamp(min=NEAR), rtol=0, atol=0, equal_nan=True)
         d = torch.cat([around(NEAR), around(FAR)])
         assert torch.equal(_depth_in_range(d), (d >= NEAR) & (d <= FAR))
         assert _front(w).tolist() == [False, True, True, False]

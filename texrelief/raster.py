@@ -103,6 +103,11 @@ def _behind(w):
     return w < 0.01
 
 
+def _clamped_to_near(w):
+    """``w.clamp(min=NEAR)``."""
+    return w.clamp(min=0.01)
+
+
 def _depth_in_range(depth):
     """``NEAR <= depth <= FAR``."""
     return (depth >= 0.01) & (depth <= 100.0)
@@ -157,7 +162,7 @@ def _vertex_records(x, y, ww, h: int, w: int):
     per-candidate tensor here keeps the triangles innermost.
     """
     back = _behind(ww).to(x.dtype)  # 1 behind the near plane (arithmetic, not torch.where: ~10x cheaper)
-    ws = ww.clamp(min=0.01)  # = w in front (NEAR)
+    ws = _clamped_to_near(ww)  # = w in front
     fx, fy = _pixel_coords(x / ws, y / ws, h, w)
     (clo, chi), (rlo, rhi) = _centre_span(fx, w), _centre_span(fy, h)
     # behind: pushed past the image, so that min/max over a triangle's corners ignore them
