@@ -9,6 +9,7 @@ pixels), ``shade`` (parallax, map fetches, Phong), ``assemble`` (images); then `
 (chunked as render() chunks). The raster line is split into the lattice cull (``_quad_keep``, fine grids),
 the per-triangle classes (``_grid_classes`` / ``_classes_at``),
 the per-triangle set-up (with the number of triangles that reach it) and the dense candidate tests.
+Compiled, it ends with the number of calls of each compiled function in one render.
 """
 import argparse
 import statistics
@@ -94,6 +95,30 @@ def main():
         print(f"assemble  {t:8.2f} ms/view")
     t, _ = median_ms(lambda: render(scene, cams, compile=args.compile), nv)
     print(f"render    {t:8.2f} ms/view   ({'compiled' if args.compile else 'eager'}, {args.threads} thread(s))")
+    if args.compile:
+        print(f"  compiled calls per render: {compiled_calls(lambda: render(scene, cams, compile=True))}")
+
+
+def compiled_calls(fn) -> str:
+    """The calls of each compiled function while ``fn()`` runs (compiled already): each costs
+    Dynamo's fixed overhead (guards, wrappers; 60-100 us on these CPUs) besides its kernels."""
+    from texrelief import _compile
+    counts = {}
+    saved = dict(_compile._compiled)
+
+    def counting(f, c):
+        def call(*a, **k):
+            counts[f.__name__] = counts.get(f.__name__, 0) + 1
+            return c(*a, **k)
+        return call
+    for f, c in saved.items():
+        _compile._compiled[f] = counting(f, c)
+    try:
+        fn()
+    finally:
+        _compile._compiled.update(saved)
+    parts = sorted(counts.items(), key=lambda kv: -kv[1])
+    return f"{sum(counts.values())} (" + ", ".join(f"{k} {v}" for k, v in parts) + ")"
 
 
 if __name__ == "__main__":
