@@ -192,7 +192,8 @@ def _record_hit(hk, surf, scale, tol, last: bool, force, found, h_hit, gap_prev,
     written once by adding ``new * value`` (exact, values finite; ~10x cheaper than torch.where
     on CPUs), and compiled, no bool tensor is stored (Inductor's CPU bool stores are ~10x slower
     than eager's). With ``nxt = (uv, d, H_{k+1}, map h, map w)`` also the lookup coordinates of
-    the next sample, for :meth:`~texrelief.sampling.PointSampler.at_grid` (else None)."""
+    the next sample, for :meth:`~texrelief.sampling.PointSampler.at_grid` (else None). ``scale``
+    and ``tol`` are floats (or tensors), compiled 0-d tensors of the dtype (see :func:`march`)."""
     grid = None
     if nxt is not None:
         n_uv, n_d, n_hk, mh, mw = nxt

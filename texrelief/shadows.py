@@ -199,10 +199,11 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
 
 @maybe_compiled
 def _shadow_sample(surf, uv, step_uv, h0, step_h, nf, inv_nf, above, worst, under, k, scale, tol,
-                   inv_scale: float):
+                   inv_scale):
     """Sample ``k`` (a 0-d float) of the shadow march: the penetration of the rays (``surf (N, 1)``
-    the height map at ``uv + k step_uv``) and the new ``worst`` and ``under``. Flags are 0 / 1
-    floats (compiled, no bool is stored: Inductor's CPU bool stores are ~10x slower than eager's)."""
+    the height map at ``uv + k step_uv``) and the new ``worst`` and ``under``. ``scale, tol,
+    inv_scale`` are floats, or (compiled) 0-d tensors of the dtype. Flags are 0 / 1 floats
+    (compiled, no bool is stored: Inductor's CPU bool stores are ~10x slower than eager's)."""
     uv_k = uv + k * step_uv
     # the surface is the unit square: past its border nothing casts a shadow (no wrap round)
     live = (above > 0) & (k <= nf) & inside_unit_square(uv_k)
