@@ -42,9 +42,15 @@ def maybe_compiled(fn):
     return wrapper
 
 
-def active() -> bool:
-    """Whether the :func:`maybe_compiled` functions run compiled now (inside :func:`compiling`)."""
-    return _state["enabled"]
+def graph_scalars(values: tuple, dtype, device) -> tuple:
+    """``values`` (Python numbers) as 0-d tensors of ``dtype`` on ``device`` while the compiled
+    functions run, for a function called many times a render (a march's layers, samples): Dynamo
+    makes each Python float argument a tensor input that it builds again at every call (~25 us a
+    float). The tensors hold the values eager's Python floats are rounded to. Eager, or where one
+    of them is a tensor already (autograd), ``values`` unchanged."""
+    if not _state["enabled"] or any(isinstance(v, torch.Tensor) for v in values):
+        return tuple(values)
+    return tuple(torch.tensor(float(v), dtype=dtype, device=device) for v in values)
 
 
 def int32_on_cpu(device, *sizes: int) -> bool:

@@ -106,12 +106,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         # a 0-d tensor: torch.compile would specialise on a Python float, once per layer
         return torch.full((), 1.0 - k / n, dtype=uv.dtype, device=uv.device) * scale
 
-    # compiled, the hit test gets the scale and tolerance as 0-d tensors of the dtype (the values
-    # eager's Python floats are rounded to): Dynamo makes a Python float a tensor input that it
-    # builds at every call, i.e. every layer
-    r_scale, r_tol = scale, tol
-    if _compile.active() and not isinstance(scale, torch.Tensor):
-        r_scale, r_tol = (torch.tensor(v, dtype=uv.dtype, device=uv.device) for v in (scale, tol))
+    r_scale, r_tol = _compile.graph_scalars((scale, tol), uv.dtype, uv.device)  # (the hit test's, every layer)
     hk = ray_height(0, w_n)
     for k in range(n + 1):
         if grid is not None:
@@ -193,7 +188,7 @@ def _record_hit(hk, surf, scale, tol, last: bool, force, found, h_hit, gap_prev,
     on CPUs), and compiled, no bool tensor is stored (Inductor's CPU bool stores are ~10x slower
     than eager's). With ``nxt = (uv, d, H_{k+1}, map h, map w)`` also the lookup coordinates of
     the next sample, for :meth:`~texrelief.sampling.PointSampler.at_grid` (else None). ``scale``
-    and ``tol`` are floats (or tensors), compiled 0-d tensors of the dtype (see :func:`march`)."""
+    and ``tol`` are floats (or tensors), compiled 0-d tensors (:func:`~texrelief._compile.graph_scalars`)."""
     grid = None
     if nxt is not None:
         n_uv, n_d, n_hk, mh, mw = nxt

@@ -161,12 +161,7 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
     w = [uv, step_uv, h0, step_h, nf, nf.reciprocal(), above.to(dt), torch.zeros_like(h0), torch.zeros_like(h0)]
     fetch = height_fetch
     at_offset = getattr(height_fetch, "at_offset", None)
-    # compiled, the samples get the scale, tolerance and 1 / scale as 0-d tensors of the dtype (the
-    # values eager's Python floats are rounded to): Dynamo makes a Python float a tensor input that
-    # it builds at every call, i.e. every sample
-    consts = (scale, tol, inv_scale)
-    if _compile.active() and not any(isinstance(v, torch.Tensor) for v in consts):
-        consts = tuple(torch.tensor(float(v), dtype=dt, device=dev) for v in consts)
+    consts = _compile.graph_scalars((scale, tol, inv_scale), dt, dev)  # (every sample's)
     for k in range(1, kmax + 1):
         k_t = torch.full((), float(k), dtype=dt, device=dev)  # (a 0-d tensor: compiled code would specialise on k)
         w_uv, w_step_uv = w[0], w[1]
@@ -202,7 +197,7 @@ def _shadow_sample(surf, uv, step_uv, h0, step_h, nf, inv_nf, above, worst, unde
                    inv_scale):
     """Sample ``k`` (a 0-d float) of the shadow march: the penetration of the rays (``surf (N, 1)``
     the height map at ``uv + k step_uv``) and the new ``worst`` and ``under``. ``scale, tol,
-    inv_scale`` are floats, or (compiled) 0-d tensors of the dtype. Flags are 0 / 1 floats
+    inv_scale`` are floats, or compiled 0-d tensors (:func:`~texrelief._compile.graph_scalars`). Flags are 0 / 1 floats
     (compiled, no bool is stored: Inductor's CPU bool stores are ~10x slower than eager's)."""
     uv_k = uv + k * step_uv
     # the surface is the unit square: past its border nothing casts a shadow (no wrap round)
