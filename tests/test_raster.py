@@ -307,6 +307,40 @@ def test_dense_keys_32_bit_form_gives_the_int64_form_keys(monkeypatch):
     assert ids_seen > 2 ** 31 - 100 and empty > 1000 and drawn > 1000
 
 
+def test_vertex_major_set_up_gives_the_planar_set_up_records(monkeypatch):
+    """raster._setup_sorted on the vertex-major copy of a block's records (the form compiled CPU
+    renders of coarse grids use, see raster.rasterize_grid) gives exactly the records and corner
+    indices of the planar form, for every block of a grid seen from several sides (some corners
+    behind the near plane)."""
+    from texrelief import raster as R
+    from texrelief.grid import lattice_block
+    calls, setup = [], R._setup_sorted
+
+    def spy(*args):
+        calls.append(args)
+        return setup(*args)
+    monkeypatch.setattr(R, "_setup_sorted", spy)
+    n, h, w = 40, 96, 128  # (2 n^2 < h w / 2: no pre-test)
+    g = torch.Generator().manual_seed(8)
+    hf = Heightfield(n, torch.rand(1, n + 1, n + 1, generator=g) * 0.2)
+    cams = Cameras.look_at([(0.3, 1.6, 1.8), (-1.9, 0.9, 0.2), (0.0, 0.05, 0.4)], (0, 0, 0), fov_y=70, width=w,
+                           height=h)
+    R.rasterize_grid(hf, cams, triangles_per_block=2000)  # several blocks and pieces
+    assert len(calls) > 3
+    mats = cams.full_matrix().to(hf.y.dtype)
+    set_up = 0
+    for src, order, q, nn, nrows, r0, *rest in calls:
+        assert q is None and len(rest) == 2  # eager, coarse grid: the planar form
+        vrec, vmaj = R._lattice_records.eager(*lattice_block(hf, mats, r0, r0 + nrows), h, w, True)
+        assert torch.equal(vrec.view(R._VREC, -1), src)
+        planar = setup.eager(src, order, q, nn, nrows, r0, *rest)
+        vertex_major = setup.eager(vmaj.view(-1, R._VERTEX_MAJOR_ROWS), order, q, nn, nrows, r0, *rest, True)
+        for a, b in zip(vertex_major, planar):
+            assert torch.equal(a, b)
+        set_up += order.numel()
+    assert set_up > 4000
+
+
 def test_near_and_far_literals_of_the_compiled_functions_are_near_and_far():
     """The rasterizer's compiled functions hold NEAR and FAR as literals (a float global costs
     every compiled call a tensor built from it): they compare exactly as the constants do, at

@@ -53,13 +53,18 @@ def graph_scalars(values: tuple, dtype, device) -> tuple:
     return tuple(torch.tensor(float(v), dtype=dtype, device=device) for v in values)
 
 
+def compiled_on_cpu(device) -> bool:
+    """Whether the compiled functions run (inside :func:`compiling`) and on a CPU ``device``."""
+    return _state["enabled"] and torch.device(device).type == "cpu"
+
+
 def int32_on_cpu(device, *sizes: int) -> bool:
     """Whether the compiled functions should get their integer inputs as int32 (or floats): they
     run compiled, on a CPU, and every index below ``max(sizes)`` fits in 31 bits. Inductor's AVX2
     code loads every integer vector through a stack buffer (at::vec's ``loadu(ptr, count)`` has
     no full-vector path: a store-forwarding stall) and emulates int64 compares and conversions
     lane by lane; its float loads are plain."""
-    return _state["enabled"] and torch.device(device).type == "cpu" and max(sizes) < 2 ** 31
+    return compiled_on_cpu(device) and max(sizes) < 2 ** 31
 
 
 @contextlib.contextmanager

@@ -139,6 +139,8 @@ def _pixel_box(xmin, xmax, ymin, ymax, h: int, w: int):
 #: rows of a vertex record (see :func:`_vertex_records`)
 _VX, _VY, _VW, _CLO, _CHI, _RLO, _RHI, _FX, _FY = range(9)
 _VREC = 9
+#: rows of the vertex-major copy of a lattice block's records (the set-up's 7, padded to 32 bytes)
+_VERTEX_MAJOR_ROWS = 8
 #: rows of a vertex record that the per-triangle set-up reads
 _SETUP_ROWS = 7
 
@@ -172,11 +174,14 @@ def _vertex_records(x, y, ww, h: int, w: int):
 
 
 @maybe_compiled
-def _lattice_records(x, z, y, rows, h: int, w: int):
+def _lattice_records(x, z, y, rows, h: int, w: int, vertex_major: bool = False):
     """:func:`_vertex_records` of a lattice block (:func:`~texrelief.grid.lattice_block`),
-    projected in the same call (compiled, one pass)."""
+    projected in the same call (compiled, one pass), and with ``vertex_major`` also its first 8
+    rows vertex by vertex, ``(B, R+1, n+1, 8)`` (else None): the compiled set-up gathers its
+    triangles' corners from that copy (see :func:`_setup_sorted`)."""
     clip = lattice_clip_planar(x, z, y, rows)  # (B, 3, R+1, n+1)
-    return _vertex_records.eager(clip[:, 0], clip[:, 1], clip[:, 2], h, w)
+    vrec = _vertex_records.eager(clip[:, 0], clip[:, 1], clip[:, 2], h, w)
+    return vrec, (vrec[:_VERTEX_MAJOR_ROWS].movedim(0, -1).contiguous() if vertex_major else None)
 
 
 #: boxes up to 16 x 16 pixels are tested as dense blocks, grouped by these widths and heights
@@ -580,10 +585,14 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     lut = _class_table(hf.y.device)  # (an argument of the compiled calls: a cache lookup in them would be a guard)
     # compiled on the CPU the index arithmetic runs in int32, so does the set-up's integer record
     small = _compile.int32_on_cpu(hf.y.device, b * h * w, 2 * b * n * n, b * (n + 1) * (n + 1))
+    # compiled on the CPU, where most triangles are set up (no pre-test), the set-up gathers their
+    # corners from a vertex-major copy of the records (default scene 3% faster; fine grids, which
+    # set up a few percent of their triangles, 12% slower with it: the copy costs more)
+    vertex_major = not pretest and _compile.compiled_on_cpu(hf.y.device)
     r1 = 0
     while r1 < n:
         r0, r1 = r1, min(n, r1 + rows)
-        vrec = _lattice_records(*lattice_block(hf, mats, r0, r1), h, w)  # (9, B, R+1, n+1)
+        vrec, vmaj = _lattice_records(*lattice_block(hf, mats, r0, r1), h, w, vertex_major)  # (9, B, R+1, n+1)
         if pretest:  # fine grids: most quads hold no centre; classify the others, compacted
             q = _quad_keep(vrec, w, h).view(-1).nonzero()[:, 0]  # (view R + i) n + j
             if small:
@@ -597,7 +606,7 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
         counts = torch.bincount(cls, minlength=_DROPPED + 1).tolist()
         kept = sum(counts[:_DROPPED])
         if kept:
-            _draw_block(vrec, q, cls, counts, kept, r0, r1 - r0, n, h, w, zbuf, triangles_per_block, small)
+            _draw_block(vrec, q, cls, counts, kept, r0, r1 - r0, n, h, w, zbuf, triangles_per_block, small, vmaj)
         # next block: about triangles_per_block survivors at this block's keep rate (fine grids keep few)
         rate = kept / (2.0 * b * (r1 - r0) * n)
         rows = max(1, min(max_rows, int(triangles_per_block / max(rate, 1e-3) // (2 * n * b))))
@@ -605,11 +614,12 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
 
 
 def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: int, h: int, w: int,
-                zbuf: torch.Tensor, triangles_per_block: int, small: bool = False) -> None:
+                zbuf: torch.Tensor, triangles_per_block: int, small: bool = False, vmaj=None) -> None:
     """Set up and draw the ``kept`` classified triangles of a lattice block, in class order.
 
     ``cls`` is flat over ``(B, 2, R, n)`` (``q`` None), or over ``(2, Q)`` for the quads ``q``
-    kept by :func:`_quad_keep`. With ``small``, indices are int32 (see :func:`rasterize_grid`).
+    kept by :func:`_quad_keep`. With ``small``, indices are int32 (see :func:`rasterize_grid`);
+    with ``vmaj`` (the vertex-major copy of ``vrec``) the set-up gathers the corners from it.
     """
     # classes contiguous (stable: views in order), dropped cut
     order, counts = _merge_rare(torch.argsort(cls, stable=True)[:kept], counts)
@@ -620,7 +630,10 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
         order = order.to(torch.int32)
     for p0 in range(0, boxed, triangles_per_block):
         part = order[p0:min(p0 + triangles_per_block, boxed)]
-        rec, irec = _setup_sorted(src, part, q, n, nrows, r0, h, w)[:2]
+        if vmaj is None:
+            rec, irec = _setup_sorted(src, part, q, n, nrows, r0, h, w)[:2]
+        else:
+            rec, irec = _setup_sorted(vmaj.view(-1, _VERTEX_MAJOR_ROWS), part, q, n, nrows, r0, h, w, True)[:2]
         _draw_classes(rec, irec, counts, p0, h, w, zbuf)
     if ncross:  # rare: their boxes come from the part in front of the near plane
         corners, view, tid = _sorted_corners(order[boxed:kept], q, n, nrows, r0)
@@ -668,14 +681,21 @@ def _sorted_corners(order, q, n: int, nrows: int, r0: int):
 
 
 @maybe_compiled
-def _setup_sorted(src, order, q, n: int, nrows: int, r0: int, h: int, w: int):
+def _setup_sorted(src, order, q, n: int, nrows: int, r0: int, h: int, w: int, vertex_major: bool = False):
     """:func:`_setup` of the triangles ``order`` of a block (see :func:`_sorted_corners`), their
-    corners gathered from the block's vertex records ``src (9, V)`` (compiled, in the same pass).
+    corners gathered from the block's vertex records ``src (9, V)`` (compiled, in the same pass),
+    or with ``vertex_major`` from their vertex-major copy ``src (V, 8)``: compiled on the CPU,
+    Inductor gathers element by element, and a corner's 7 values then share a cache line
+    instead of lying on 7 (the set-up of the default scene 1.27x faster, same records).
 
     Also returns the corners' indices: compiled, Inductor then computes them once, instead of
     once in each of its loops over the triangles (set-up 1.25x faster)."""
     corners, view, tid = _sorted_corners(order, q, n, nrows, r0)
-    rec, irec = _setup.eager(*(src[:_SETUP_ROWS].index_select(1, c) for c in corners), view, tid, h, w)
+    if vertex_major:
+        recs = [src.index_select(0, c).t() for c in corners]
+    else:
+        recs = [src[:_SETUP_ROWS].index_select(1, c) for c in corners]
+    rec, irec = _setup.eager(*recs, view, tid, h, w)
     return (rec, irec) + corners
 
 
