@@ -19,9 +19,13 @@ def test_compiled_render_matches_eager():
     # eyes a few hundredths above the surface: triangles cross the near plane (their own path)
     near = Cameras.look_at([(0.0, 0.02, 0.3), (0.5, 0.05, -0.2)], [(0.0, 0.0, -1.0), (-1.0, 0.0, 0.0)], fov_y=70,
                            width=48, height=40)
-    for scene, cams in [(s, cams) for s in scenes] + [(Scene(material=stones, grid=100), near)]:
-        eager = render(scene, cams)
-        comp = render(scene, cams, compile=True)
+    # and 4 views in chunks of 2: compiled on the CPU their z-buffers are drawn ahead, in one call
+    four = Cameras.orbit(4, elevation=50.0, distance=2.6, width=48, height=40)
+    cases = [(s, cams, None) for s in scenes] + [(Scene(material=stones, grid=100), near, None),
+                                                 (scenes[0], four, 2)]
+    for scene, cams, bs in cases:
+        eager = render(scene, cams, batch_size=bs)
+        comp = render(scene, cams, compile=True, batch_size=bs)
         assert eager.mask.any() and (~eager.mask).any()
         assert torch.equal(comp.mask, eager.mask)
         for f in ("rgb", "depth", "position", "normal", "uv"):

@@ -324,3 +324,57 @@ def test_outputs_lower_the_memory_estimate():
     assert full == 2 * 100 * (17 * 4 + 1)  # 17 float32 channels and the mask byte
     assert estimate_memory(scene, cams, 2, outputs=())["outputs"] == 2 * 100 * (3 * 4 + 1)
     assert estimate_memory(scene, cams, 2, outputs=("uv", "depth"))["outputs"] == 2 * 100 * (6 * 4 + 1)
+
+
+def test_z_buffers_drawn_ahead_give_the_chunks_own_renders(monkeypatch, device):
+    """render() draws the z-buffers of several chunks in one call where texrelief.render._raster_ahead
+    says so (compiled on a CPU); each chunk is then shaded from its slice of them. Forced here
+    (eager, any device), in groups that do not divide the batch: every buffer equals the render
+    whose chunks draw their own."""
+    import sys
+    rm = sys.modules["texrelief.render"]
+    scene = Scene(material=Material.preset("stones", size=32).to(device), grid=16)
+    cams = Cameras.orbit(7, elevation=35.0, distance=2.8, width=40, height=32)
+    plain = render(scene, cams, batch_size=2)
+    groups = []
+    draw = rm._rasterize_views
+
+    def spy(prep, c, sl, chunks):
+        groups.append((sl.start, len(c), chunks))
+        return draw(prep, c, sl, chunks)
+    monkeypatch.setattr(rm, "_raster_ahead", lambda *a: 4)
+    monkeypatch.setattr(rm, "_rasterize_views", spy)
+    ahead = render(scene, cams, batch_size=2)
+    assert groups == [(0, 4, 2), (4, 3, 2)]
+    assert plain.mask.any()
+    for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
+        assert torch.equal(getattr(ahead, f), getattr(plain, f)), f
+
+
+def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
+    """The views drawn ahead: none eager, with several samples per pixel, on fine grids or where one
+    chunk is all the group would hold; else a multiple of the chunk, at most RASTER_AHEAD_PIXELS
+    pixels."""
+    import dataclasses
+    import sys
+
+    from texrelief._compile import compiling
+    rm = sys.modules["texrelief.render"]
+    scene = Scene(material=Material.preset("stones", size=32), grid=16)
+    cpu = torch.device("cpu")
+    for views, size, bs in [(16, 256, 4), (32, 256, 8), (7, 256, 2), (64, 512, 1), (40, 64, 64)]:
+        cams = Cameras.orbit(views, width=size, height=size)
+        assert rm._raster_ahead(scene, cams, bs, cpu) == 0  # eager
+        with compiling(True):
+            got = rm._raster_ahead(scene, cams, bs, cpu)
+            assert rm._raster_ahead(dataclasses.replace(scene, samples=4), cams, bs, cpu) == 0
+        if got:
+            assert got % bs == 0 and bs < got <= views and got * size * size <= rm.RASTER_AHEAD_PIXELS
+        else:
+            assert 2 * bs > min(views, rm.RASTER_AHEAD_PIXELS // (size * size))
+    with compiling(True):
+        assert rm._raster_ahead(scene, Cameras.orbit(16, width=256, height=256), 4, cpu) == 16
+        # a fine grid (triangles about a pixel: raster.fine_grid) draws chunk by chunk
+        fine = dataclasses.replace(scene, grid=200)
+        assert rm._raster_ahead(fine, Cameras.orbit(16, width=256, height=256), 4, cpu) == 0
+        assert rm._raster_ahead(fine, Cameras.orbit(16, width=512, height=512), 1, cpu) == 4

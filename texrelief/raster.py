@@ -558,8 +558,15 @@ def _quads_per_block(device) -> int:
     return QUADS_PER_BLOCK * (max(1, torch.get_num_threads()) + 1)
 
 
+def fine_grid(n: int, h: int, w: int) -> bool:
+    """Whether :func:`rasterize_grid` pre-tests the quads of an ``n x n`` grid in ``h x w`` views
+    in screen space: it pays where triangles are about a pixel or smaller (then few of them
+    are set up)."""
+    return 2 * n * n >= h * w // 2
+
+
 def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = None,
-                   zbuf: torch.Tensor | None = None) -> torch.Tensor:
+                   zbuf: torch.Tensor | None = None, quads_per_block: int | None = None) -> torch.Tensor:
     """Z-buffer ``(B * H * W,)`` int64 of the grid for every camera.
 
     The grid is streamed in blocks of quad rows, so memory is bounded by the
@@ -570,7 +577,8 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     centre, see :func:`_grid_classes`) before any per-triangle set-up. The
     survivors are sorted by class, gathered in that order and set up in pieces
     of ``triangles_per_block`` (default: see :data:`TRIANGLES_PER_BLOCK`), so the
-    set-up records are never re-ordered.
+    set-up records are never re-ordered. A block holds at most ``quads_per_block``
+    quad-views (default: see :data:`QUADS_PER_BLOCK`).
     """
     b, h, w = len(cameras), cameras.height, cameras.width
     triangles_per_block = triangles_per_block or _triangles_per_block(hf.y.device)
@@ -578,10 +586,9 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     if zbuf is None:
         zbuf = new_zbuffer(b, h, w, hf.y.device)
     n = hf.n
-    max_rows = max(1, _quads_per_block(hf.y.device) // max(1, n * b))
+    max_rows = max(1, (quads_per_block or _quads_per_block(hf.y.device)) // max(1, n * b))
     rows = max(1, min(max_rows, triangles_per_block // max(1, 2 * n * b)))
-    # the screen-space pre-test pays where triangles are about a pixel or smaller
-    pretest = 2 * n * n >= h * w // 2
+    pretest = fine_grid(n, h, w)
     lut = _class_table(hf.y.device)  # (an argument of the compiled calls: a cache lookup in them would be a guard)
     # compiled on the CPU the index arithmetic runs in int32, so does the set-up's integer record
     small = _compile.int32_on_cpu(hf.y.device, b * h * w, 2 * b * n * n, b * (n + 1) * (n + 1))

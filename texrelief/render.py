@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import _compile
 from ._checks import TexreliefError
 from ._compile import compiling
 from .cameras import Cameras
@@ -17,7 +18,7 @@ from .gbuffer import GBuffer, Surface, grid_surface, per_pixel
 from .grid import Heightfield, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
 from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
-from .raster import rasterize_grid
+from .raster import _quads_per_block, _triangles_per_block, fine_grid, rasterize_grid
 from .sampling import PaddedMap, PointSampler, prepare, prepare_packed
 from .scene import Scene
 from .shading import shade_pixels, take_rows
@@ -36,7 +37,8 @@ PIXELS_PER_CHUNK_CUDA = 1 << 22
 #: working bytes per pixel of a chunk in flight, per byte of the dtype (z-buffer, the drawn pixels'
 #: surface and shading temporaries; measured peak over several scenes, rounded up)
 _WORK_FLOATS = 32
-#: fixed working set: one block of triangles and one block of candidate pixels
+#: fixed working set: one block of triangles and one block of candidate pixels (compiled on a CPU,
+#: also the z-buffers drawn ahead: :data:`RASTER_AHEAD_PIXELS`, 8 MB, in blocks up to 4x larger)
 _FIXED_BYTES = 128 << 20
 
 
@@ -263,10 +265,19 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         # the whole result, allocated once; each chunk of views is assembled straight into its slice
         out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
         gb = None
+        ahead = _raster_ahead(scene, cameras, batch_size, device)
+        zgroup, g0 = None, 0
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
+            zbuf = None
+            if ahead:  # the z-buffers of `ahead` views at once, then their chunks shaded one by one
+                if s0 % ahead == 0:
+                    g0 = s0
+                    zgroup = _rasterize_views(prep, cameras[s0:s0 + ahead], slice(s0, s0 + ahead), ahead // batch_size)
+                hw = cameras.height * cameras.width
+                zbuf = zgroup[(s0 - g0) * hw:(sl.stop - g0) * hw]
             dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
-            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest)
+            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest, zbuf)
             if dest is None:
                 for f in fields:
                     out[f][sl] = getattr(part, f)
@@ -334,12 +345,13 @@ def sample_offsets(samples: int) -> list:
 
 
 def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool,
-                    fields: tuple, dest: dict | None = None) -> RenderResult:
+                    fields: tuple, dest: dict | None = None, zbuf: torch.Tensor | None = None) -> RenderResult:
     """One chunk of views, box-filtering ``scene.samples`` samples per pixel (one sample: the
-    images are written into ``dest`` when given); the buffers ``fields`` (see :func:`_outputs`)."""
+    images are written into ``dest`` when given, and ``zbuf``, when given, is the chunk's
+    z-buffer, drawn ahead); the buffers ``fields`` (see :func:`_outputs`)."""
     offs = sample_offsets(scene.samples)
     if len(offs) == 1:
-        return _render_chunk(scene, prep, cams, sl, keep_gbuffer, fields, dest)
+        return _render_chunk(scene, prep, cams, sl, keep_gbuffer, fields, dest, zbuf)
     acc = None
     gb = None
     means = [f for f in fields if f not in ("rgb", "mask", "coverage")]  # averaged over the drawn samples
@@ -362,13 +374,44 @@ def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, kee
                         gbuffer=gb, **out)
 
 
+#: compiled on a CPU, the z-buffers of this many pixels of views (16 views at 256x256, 8 MB) of a
+#: coarse grid are drawn in one call, in blocks as many times larger, then shaded chunk by
+#: chunk: a 4-view chunk's triangles fill one block of the rasterizer, and each block pays ~40
+#: compiled calls (one per size class) of Dynamo's fixed overhead (60-90 us each). The default
+#: scene x0.93 compiled on one thread, x0.92 on two; eager, the same grouping measured 2% slower,
+#: and fine grids (few triangles set up, see raster.fine_grid) 4-13% slower in larger blocks
+RASTER_AHEAD_PIXELS = 1 << 20
+
+
+def _raster_ahead(scene: Scene, cameras: Cameras, batch_size: int, device) -> int:
+    """Views whose z-buffers :func:`render` draws at once, a multiple of ``batch_size`` (0: each
+    chunk draws its own)."""
+    h, w = cameras.height, cameras.width
+    if not _compile.compiled_on_cpu(device) or scene.samples != 1 or fine_grid(scene.grid, h, w):
+        return 0
+    groups = min(len(cameras), RASTER_AHEAD_PIXELS // (h * w)) // batch_size
+    return groups * batch_size if groups > 1 else 0
+
+
+def _rasterize_views(prep: _Prepared, cams: Cameras, sl: slice, chunks: int) -> torch.Tensor:
+    """The z-buffer of the views ``sl`` (``chunks`` render chunks), the grid in blocks as large
+    (in triangles and quads per view) as one chunk's."""
+    hf = prep.hf
+    if hf.y.shape[0] > 1:
+        hf = Heightfield(hf.n, hf.y[sl])
+    dev = hf.y.device
+    return rasterize_grid(hf, cams, triangles_per_block=chunks * _triangles_per_block(dev),
+                          quads_per_block=chunks * _quads_per_block(dev))
+
+
 def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool, fields: tuple,
-                  dest: dict | None = None) -> RenderResult:
+                  dest: dict | None = None, zbuf: torch.Tensor | None = None) -> RenderResult:
     hf = prep.hf
     if hf.y.shape[0] > 1:
         hf = Heightfield(hf.n, hf.y[sl])
     vn = prep.vnormals[sl] if (prep.vnormals is not None and prep.vnormals.shape[0] > 1) else prep.vnormals
-    zbuf = rasterize_grid(hf, cams)
+    if zbuf is None:
+        zbuf = rasterize_grid(hf, cams)
     surf = grid_surface(hf, vn, cams, zbuf, derivatives=scene.filtering != "bilinear")
     out = shade(scene, prep, cams, surf, sl)
     gb = GBuffer.from_surface(surf) if keep_gbuffer else None
