@@ -59,6 +59,11 @@ def main():
         calls = {}
         for k, rev in enumerate(args.revs):
             tr = load(rev, k, tmp)
+            if k == 0 and hasattr(tr, "tune_allocator"):
+                # as the benchmarks and the command do: else malloc's thresholds, which it adjusts as
+                # the process runs, decide whether a render's large blocks pay fresh page faults,
+                # differently for each commit (see the README, "Freed buffers kept")
+                tr.tune_allocator()
             if args.parallax:
                 scene = tr.Scene(material=tr.Material.preset("bricks"), grid=args.grid, displace=False,
                                  parallax=tr.Parallax(mode=args.parallax, layers=32))
