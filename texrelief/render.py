@@ -378,8 +378,10 @@ def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, kee
 #: coarse grid are drawn in one call, in blocks as many times larger, then shaded chunk by
 #: chunk: a 4-view chunk's triangles fill one block of the rasterizer, and each block pays ~40
 #: compiled calls (one per size class) of Dynamo's fixed overhead (60-90 us each). The default
-#: scene x0.93 compiled on one thread, x0.92 on two; eager, the same grouping measured 2% slower,
-#: and fine grids (few triangles set up, see raster.fine_grid) 4-13% slower in larger blocks
+#: scene x0.93 compiled on one thread, x0.87 on two. Eager draws chunk by chunk: grouped, its
+#: float64 set-up temporaries over the larger blocks took the peak past 2x the returned buffers
+#: (2.4x, for x0.94); fine grids (few triangles set up, see raster.fine_grid) too: 4-13% slower
+#: in larger blocks
 RASTER_AHEAD_PIXELS = 1 << 20
 
 
