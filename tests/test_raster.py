@@ -329,12 +329,12 @@ def test_vertex_major_set_up_gives_the_planar_set_up_records(monkeypatch):
     assert len(calls) > 3
     mats = cams.full_matrix().to(hf.y.dtype)
     set_up = 0
-    for src, order, q, nn, nrows, r0, *rest in calls:
-        assert q is None and len(rest) == 2  # eager, coarse grid: the planar form
+    for src, order, q, nn, nrows, r0, hh, ww, vm in calls:
+        assert q is None and vm is False  # eager, coarse grid: the planar form
         vrec, vmaj = R._lattice_records.eager(*lattice_block(hf, mats, r0, r0 + nrows), h, w, True)
         assert torch.equal(vrec.view(R._VREC, -1), src)
-        planar = setup.eager(src, order, q, nn, nrows, r0, *rest)
-        vertex_major = setup.eager(vmaj.view(-1, R._VERTEX_MAJOR_ROWS), order, q, nn, nrows, r0, *rest, True)
+        planar = setup.eager(src, order, q, nn, nrows, r0, hh, ww)
+        vertex_major = setup.eager(vmaj.view(-1, R._VERTEX_MAJOR_ROWS), order, q, nn, nrows, r0, hh, ww, True)
         for a, b in zip(vertex_major, planar):
             assert torch.equal(a, b)
         set_up += order.numel()

@@ -635,12 +635,10 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
     boxed = kept - ncross  # dense and large classes, then the near-plane crossings
     if small:  # (see rasterize_grid)
         order = order.to(torch.int32)
+    corners_from = src if vmaj is None else vmaj.view(-1, _VERTEX_MAJOR_ROWS)
     for p0 in range(0, boxed, triangles_per_block):
         part = order[p0:min(p0 + triangles_per_block, boxed)]
-        if vmaj is None:
-            rec, irec = _setup_sorted(src, part, q, n, nrows, r0, h, w)[:2]
-        else:
-            rec, irec = _setup_sorted(vmaj.view(-1, _VERTEX_MAJOR_ROWS), part, q, n, nrows, r0, h, w, True)[:2]
+        rec, irec = _setup_sorted(corners_from, part, q, n, nrows, r0, h, w, vmaj is not None)[:2]
         _draw_classes(rec, irec, counts, p0, h, w, zbuf)
     if ncross:  # rare: their boxes come from the part in front of the near plane
         corners, view, tid = _sorted_corners(order[boxed:kept], q, n, nrows, r0)

@@ -200,6 +200,11 @@ class _Prepared:
         self.hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype)
         self.vnormals = vertex_normals(self.hf) if (displaced and scene.normal == "geometry") else None
 
+    def heightfield(self, sl: slice) -> Heightfield:
+        """The heightfield of the views ``sl`` (itself where one is shared by every view)."""
+        hf = self.hf
+        return Heightfield(hf.n, hf.y[sl]) if hf.y.shape[0] > 1 else hf
+
 
 def _take(pm, sl: slice):
     """The views ``sl`` of a per-view map (or of each level of a mip chain); a shared map as is."""
@@ -266,15 +271,15 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
         gb = None
         ahead = _raster_ahead(scene, cameras, batch_size, device)
-        zgroup, g0 = None, 0
+        hw = cameras.height * cameras.width
+        zgroup = None
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
             zbuf = None
             if ahead:  # the z-buffers of `ahead` views at once, then their chunks shaded one by one
-                if s0 % ahead == 0:
-                    g0 = s0
-                    zgroup = _rasterize_views(prep, cameras[s0:s0 + ahead], slice(s0, s0 + ahead), ahead // batch_size)
-                hw = cameras.height * cameras.width
+                g0 = s0 - s0 % ahead  # the group's first view
+                if s0 == g0:
+                    zgroup = _rasterize_views(prep, cameras[g0:g0 + ahead], slice(g0, g0 + ahead), ahead // batch_size)
                 zbuf = zgroup[(s0 - g0) * hw:(sl.stop - g0) * hw]
             dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
             part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest, zbuf)
@@ -398,9 +403,7 @@ def _raster_ahead(scene: Scene, cameras: Cameras, batch_size: int, device) -> in
 def _rasterize_views(prep: _Prepared, cams: Cameras, sl: slice, chunks: int) -> torch.Tensor:
     """The z-buffer of the views ``sl`` (``chunks`` render chunks), the grid in blocks as large
     (in triangles and quads per view) as one chunk's."""
-    hf = prep.hf
-    if hf.y.shape[0] > 1:
-        hf = Heightfield(hf.n, hf.y[sl])
+    hf = prep.heightfield(sl)
     dev = hf.y.device
     return rasterize_grid(hf, cams, triangles_per_block=chunks * _triangles_per_block(dev),
                           quads_per_block=chunks * _quads_per_block(dev))
@@ -408,9 +411,7 @@ def _rasterize_views(prep: _Prepared, cams: Cameras, sl: slice, chunks: int) -> 
 
 def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool, fields: tuple,
                   dest: dict | None = None, zbuf: torch.Tensor | None = None) -> RenderResult:
-    hf = prep.hf
-    if hf.y.shape[0] > 1:
-        hf = Heightfield(hf.n, hf.y[sl])
+    hf = prep.heightfield(sl)
     vn = prep.vnormals[sl] if (prep.vnormals is not None and prep.vnormals.shape[0] > 1) else prep.vnormals
     if zbuf is None:
         zbuf = rasterize_grid(hf, cams)
