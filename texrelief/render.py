@@ -38,7 +38,8 @@ PIXELS_PER_CHUNK_CUDA = 1 << 22
 #: surface and shading temporaries; measured peak over several scenes, rounded up)
 _WORK_FLOATS = 32
 #: fixed working set: one block of triangles and one block of candidate pixels (compiled on a CPU,
-#: also the z-buffers drawn ahead: :data:`RASTER_AHEAD_PIXELS`, 8 MB, in blocks up to 4x larger)
+#: also the z-buffers drawn ahead, :data:`RASTER_AHEAD_PIXELS` of them, 8 MB, and their block: a
+#: coarse grid has fewer than H W / 2 triangles a view, so under 2^19 triangles, ~48 MB of records)
 _FIXED_BYTES = 128 << 20
 
 
