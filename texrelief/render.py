@@ -19,7 +19,7 @@ from .grid import Heightfield, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
 from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
 from .raster import _quads_per_block, _triangles_per_block, fine_grid, rasterize_grid
-from .sampling import PaddedMap, PointSampler, prepare, prepare_packed
+from .sampling import PaddedMap, PointSampler, aligned_channels, prepare, prepare_packed
 from .scene import Scene
 from .shading import shade_pixels, take_rows
 from .shadows import shadow_factor, tangent_light
@@ -194,7 +194,8 @@ class _Prepared:
             else:
                 groups.append(([t], [(name, 0, t.shape[1])]))
         if scene.filtering == "bilinear":  # packed straight into the padded texture
-            self.groups = [(prepare_packed(maps), layout) for maps, layout in groups]
+            self.groups = [(prepare_packed(maps, aligned_channels(sum(t.shape[1] for t in maps))), layout)
+                           for maps, layout in groups]
         else:  # a mip chain per packed group, built once per render
             self.groups = [(build_mips(torch.cat(maps, 1)), layout) for maps, layout in groups]
         displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given

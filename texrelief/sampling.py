@@ -37,14 +37,37 @@ def prepare(tex: torch.Tensor) -> PaddedMap:
     return prepare_packed([tex])
 
 
-def prepare_packed(texs) -> PaddedMap:
+#: texels of more than 4 channels are stored in a multiple of 8 (32 bytes: two per cache line,
+#: none straddling two); see :func:`aligned_channels`
+TEXEL_ALIGN = 8
+
+
+def aligned_channels(c: int) -> int:
+    """Channels to store a packed texture of ``c`` channels in: ``c`` up to 4, else ``c`` rounded
+    up to a multiple of :data:`TEXEL_ALIGN` (zero channels after the maps). grid_sample of the
+    default scene's 7-channel albedo + normal + AO texture (512 x 512) stored in 8 took x0.84 of
+    its time in 7 on the AMD machines (interleaved, one thread); 6 cost the same as 8, and 3 no
+    more than 4 (so those stay)."""
+    return c if c <= 4 else -(-c // TEXEL_ALIGN) * TEXEL_ALIGN
+
+
+def prepare_packed(texs, channels: int | None = None) -> PaddedMap:
     """:func:`prepare` of the maps ``texs`` (each ``(M, C_k, h, w)``, same M, h, w) concatenated
     along the channels, written straight into the padded (channels-last) storage: one copy of
     each map and of the border, instead of a concatenation, a padding and a layout change (the
-    default scene's 7-channel 512 x 512 texture: 1.7 ms instead of 3.2 on one thread)."""
+    default scene's 7-channel 512 x 512 texture: 1.7 ms instead of 3.2 on one thread).
+
+    ``channels``: the channels of the storage, at least the maps' (default: theirs); the ones
+    after the maps are zero (see :func:`aligned_channels`). A fetch returns them too.
+    """
     m, _, h, w = texs[0].shape
-    c = sum(t.shape[1] for t in texs)
+    given = sum(t.shape[1] for t in texs)
+    c = given if channels is None else channels
+    if c < given:
+        raise ValueError(f"prepare_packed(): channels={channels} is fewer than the maps' {given}")
     buf = torch.empty(m, h + 2, w + 2, c, dtype=texs[0].dtype, device=texs[0].device)
+    if c > given:
+        buf[..., given:] = 0
     c0 = 0
     for t in texs:
         buf[:, 1:h + 1, 1:w + 1, c0:c0 + t.shape[1]] = t.permute(0, 2, 3, 1)
