@@ -5,7 +5,10 @@ Environment: ``TEXRELIEF_BENCH_DEVICE`` (default cpu), ``TEXRELIEF_BENCH_THREADS
 torch.compile variants, ``TEXRELIEF_BENCH_HUGE=1`` for the 10000x10000 grid,
 ``TEXRELIEF_TUNE_ALLOCATOR=0`` to leave glibc's malloc as it is (see texrelief.allocator).
 Every benchmark records device, torch version, threads and the git commit in
-``extra_info``; views/s is ``extra_info['views_per_s']`` (from the median).
+``extra_info``; views/s is ``extra_info['views_per_s']`` (from the median), and
+``extra_info['page_faults']`` the median of the timed rounds' minor page faults (first touches
+of fresh memory, ~2.8 us each on the AMD machines: a slow run that shows thousands paid for
+memory, one that shows none was slowed by something else).
 """
 import os
 import platform
@@ -53,13 +56,28 @@ def threads(request):
     torch.set_num_threads(old)
 
 
+def _minor_faults() -> int:
+    """Minor page faults of this process so far (first touches of fresh memory: ~2.8 us each on
+    the AMD machines), 0 where getrusage is missing."""
+    try:
+        import resource
+    except ImportError:  # (Windows)
+        return 0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 def run_views(benchmark, fn, views: int, threads: int, rounds: int = 5, **extra):
     """Benchmark ``fn`` (synchronised), one warm-up, and record views/s from the median."""
+    faults = []
+
     def call():
+        f0 = _minor_faults()
         out = fn()
         sync()
+        faults.append(_minor_faults() - f0)
         return out
     call()  # warm-up (and compilation for the compiled variants)
+    faults.clear()
     benchmark.pedantic(call, rounds=rounds, iterations=1, warmup_rounds=0)
     if benchmark.stats is None:  # --benchmark-disable: the body ran once, nothing to record
         return
@@ -69,3 +87,5 @@ def run_views(benchmark, fn, views: int, threads: int, rounds: int = 5, **extra)
     benchmark.extra_info["views"] = views
     benchmark.extra_info["views_per_s"] = views / med
     benchmark.extra_info["ms_per_view"] = 1000 * med / views
+    if faults:
+        benchmark.extra_info["page_faults"] = sorted(faults)[len(faults) // 2]
