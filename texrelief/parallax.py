@@ -135,7 +135,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         if done == found.shape[0]:
             break
         if done >= COMPACT_FRACTION * found.shape[0]:  # enough of the working set has hit
-            records = _write_back(idx, records, (w_h, w_gp, w_gh))
+            records = write_back(idx, records, (w_h, w_gp, w_gh))
             keep = (found[:, 0] == 0).nonzero()[:, 0]
             idx = keep if idx is None else idx.index_select(0, keep)
             w_uv, w_d, gap_prev, w_h, w_gp, w_gh, found = (
@@ -143,7 +143,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
             w_n = None if w_n is None else w_n.index_select(0, keep)
             w_height = height.subset(idx)
             hk = ray_height(k + 1, w_n)
-    h_hit, gap_at_prev, gap_at_hit = _write_back(idx, records, (w_h, w_gp, w_gh))
+    h_hit, gap_at_prev, gap_at_hit = write_back(idx, records, (w_h, w_gp, w_gh))
     if refine == "none":
         return uv + h_hit * d
     step = scale / n_px if per_pixel else scale / n
@@ -169,9 +169,10 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     return uv + hstar * d
 
 
-def _write_back(idx, full, part):
+def write_back(idx, full, part):
     """The full-size records with the working set's ``part`` written into their rows ``idx``
-    (``idx`` None: the working set is every row, and ``part`` is the full-size records)."""
+    (``idx`` None: the working set is every row, and ``part`` is the full-size records). The
+    compacting marches share it: this one and :mod:`texrelief.shadows`'."""
     if idx is None:
         return part
     for f, p in zip(full, part):

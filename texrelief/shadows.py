@@ -46,7 +46,7 @@ import torch
 from . import _compile
 from ._checks import TexreliefError
 from ._compile import maybe_compiled
-from .parallax import COMPACT_EVERY, COMPACT_FRACTION, _write_back, inside_unit_square
+from .parallax import COMPACT_EVERY, COMPACT_FRACTION, inside_unit_square, write_back
 from .shading import normalize3, stack_last, take_rows
 
 __all__ = ["shadow_factor", "tangent_light"]
@@ -173,7 +173,7 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
         left = (done == 0).nonzero()[:, 0]
         if left.numel() > (1 - COMPACT_FRACTION) * done.numel():
             continue
-        full = _write_back(idx, full, (w[7], w[8]))
+        full = write_back(idx, full, (w[7], w[8]))
         if left.numel() == 0:
             w = None
             break
@@ -182,7 +182,7 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
         fetch = height_fetch.subset(idx)
         at_offset = getattr(fetch, "at_offset", None)
     if w is not None:
-        full = _write_back(idx, full, (w[7], w[8]))
+        full = write_back(idx, full, (w[7], w[8]))
     worst, under = full if full is not None else (torch.zeros_like(h0), torch.zeros_like(h0))
     under = under > 0
     if hard:
