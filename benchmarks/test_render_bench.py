@@ -98,15 +98,16 @@ def test_grid_1000_image_only(benchmark, threads, stones, compile_):
               compile=compile_, outputs="image")
 
 
+@pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
 @pytest.mark.parametrize("how", ["one-call", "per-view-calls"])
-def test_batching_pays(benchmark, threads, stones, how):
+def test_batching_pays(benchmark, threads, stones, how, compile_):
     """32 views in one call against 32 calls of one view (compare the two medians)."""
     benchmark.group = "batching-32"
     scene = Scene(material=stones)
     cams = orbit(32)
     if how == "one-call":
-        fn = lambda: render(scene, cams)  # noqa: E731
+        fn = lambda: render(scene, cams, compile=compile_)  # noqa: E731
     else:
         views = [cams[i] for i in range(32)]
-        fn = lambda: [render(scene, c) for c in views]  # noqa: E731
-    run_views(benchmark, fn, 32, threads, rounds=3, how=how)
+        fn = lambda: [render(scene, c, compile=compile_) for c in views]  # noqa: E731
+    run_views(benchmark, fn, 32, threads, rounds=3, how=how, compile=compile_)
