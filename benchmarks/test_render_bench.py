@@ -98,11 +98,8 @@ def test_grid_1000_image_only(benchmark, threads, stones, compile_):
               compile=compile_, outputs="image")
 
 
-@pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")
-@pytest.mark.parametrize("how", ["one-call", "per-view-calls"])
-def test_batching_pays(benchmark, threads, stones, how, compile_):
-    """32 views in one call against 32 calls of one view (compare the two medians)."""
-    benchmark.group = "batching-32"
+def _batching(benchmark, threads, stones, how, compile_):
+    benchmark.group = "batching-32" + ("-compiled" if compile_ else "")
     scene = Scene(material=stones)
     cams = orbit(32)
     if how == "one-call":
@@ -111,3 +108,17 @@ def test_batching_pays(benchmark, threads, stones, how, compile_):
         views = [cams[i] for i in range(32)]
         fn = lambda: [render(scene, c, compile=compile_) for c in views]  # noqa: E731
     run_views(benchmark, fn, 32, threads, rounds=3, how=how, compile=compile_)
+
+
+@pytest.mark.parametrize("how", ["one-call", "per-view-calls"])
+def test_batching_pays(benchmark, threads, stones, how):
+    """32 views in one call against 32 calls of one view (compare the two medians), eager."""
+    _batching(benchmark, threads, stones, how, False)
+
+
+@pytest.mark.skipif(True not in COMPILE, reason="compiled variants: TEXRELIEF_BENCH_COMPILE=1")
+@pytest.mark.parametrize("how", ["one-call", "per-view-calls"])
+def test_batching_pays_compiled(benchmark, threads, stones, how):
+    """The same, every call compiled (a separate test, so that the eager one keeps the ids of the
+    saved baselines)."""
+    _batching(benchmark, threads, stones, how, True)
