@@ -250,21 +250,35 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     v = [(r[_VX].to(hp), r[_VY].to(hp), r[_VW].to(hp)) for r in (r0, r1, r2)]
     e = [_cross(v[1], v[2]), _cross(v[2], v[0]), _cross(v[0], v[1])]
     det = v[0][0] * e[0][0] + v[0][1] * e[0][1] + v[0][2] * e[0][2]
+    del v  # (eager: each float64 temporary is freed once used, see below)
     sgn = 1 - 2 * (det < 0).to(hp)
+    # compiled: one stack, not row-by-row writes (which torch.compile turns into a select over
+    # every row); eager, each row goes straight into the record, so that the rows and their stack
+    # are not in memory together (with the float64 corners and edges freed once used, the eager
+    # set-up's peak is ~0.6x what it was)
+    rec = None if torch.compiler.is_compiling() else torch.empty((_TREC,) + det.shape, dtype=dt, device=det.device)
     rows = []
+
+    def put(x):
+        if rec is not None:
+            rec[len(rows)].copy_(x)
+            x = rec[len(rows)]
+        rows.append(x)
     for j in range(3):  # coefficient a, b, c of e0, e1, e2 and of S = e0 + e1 + e2 (in front where > 0)
-        cj = [(e[k][j] * sgn).to(dt) for k in range(3)]
-        rows += cj + [((e[0][j] + e[1][j] + e[2][j]) * sgn).to(dt)]
+        for k in range(3):
+            put((e[k][j] * sgn).to(dt))
+        put(((e[0][j] + e[1][j] + e[2][j]) * sgn).to(dt))
+    del e, sgn
     ea, eb = rows[0:3], rows[4:7]
     tiny = -torch.finfo(dt).tiny
     for a, b in zip(ea, eb):  # the tie rule: e_k >= 0 on left/top edges
-        rows.append(((a > 0) | ((a == 0) & (b > 0))).to(dt) * tiny)
+        put(((a > 0) | ((a == 0) & (b > 0))).to(dt) * tiny)
     front_any = _front(r0[_VW]) | _front(r1[_VW]) | _front(r2[_VW])
     ok = (det != 0) & torch.isfinite(det) & front_any
-    rows.append(1 / ok.to(dt) - 1)  # S > 0, or S > inf (never) for a triangle that is not ok
-    rows.append(det.abs().to(dt))
-    # one stack, not row-by-row writes (which torch.compile turns into a select over every row)
-    rec = torch.stack(rows)
+    put(1 / ok.to(dt) - 1)  # S > 0, or S > inf (never) for a triangle that is not ok
+    put(det.abs().to(dt))
+    if rec is None:
+        rec = torch.stack(rows)
     c0, c1, rr0, rr1 = (x.to(tid.dtype) for x in _corner_span(r0, r1, r2))  # (int64, or int32 ids: int32)
     c0, c1, rr0, rr1 = c0.clamp(0, w - 1), c1.clamp(max=w - 1), rr0.clamp(0, h - 1), rr1.clamp(max=h - 1)
     nr, nc = rr1 - rr0 + 1, c1 - c0 + 1
