@@ -351,10 +351,11 @@ def test_z_buffers_drawn_ahead_give_the_chunks_own_renders(monkeypatch, device):
         assert torch.equal(getattr(ahead, f), getattr(plain, f)), f
 
 
-def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
-    """The views drawn ahead: none eager, with several samples per pixel, on fine grids or where one
-    chunk is all the group would hold; else a multiple of the chunk, at most RASTER_AHEAD_PIXELS
-    pixels."""
+def test_raster_ahead_on_a_cpu_in_whole_chunks():
+    """The views drawn ahead: none on CUDA, with several samples per pixel, on fine grids or where
+    one chunk is all the group would hold; else a multiple of the chunk, at most
+    RASTER_AHEAD_PIXELS pixels compiled, RASTER_AHEAD_PIXELS_EAGER eager (and eager, only in a
+    batch that holds two such groups)."""
     import dataclasses
     import sys
 
@@ -362,18 +363,27 @@ def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
     rm = sys.modules["texrelief.render"]
     scene = Scene(material=Material.preset("stones", size=32), grid=16)
     cpu = torch.device("cpu")
-    for views, size, bs in [(16, 256, 4), (32, 256, 8), (7, 256, 2), (64, 512, 1), (40, 64, 64)]:
+    for views, size, bs in [(16, 256, 4), (32, 256, 8), (7, 256, 2), (64, 512, 1), (40, 64, 64), (12, 256, 4)]:
         cams = Cameras.orbit(views, width=size, height=size)
-        assert rm._raster_ahead(scene, cams, bs, cpu) == 0  # eager
-        with compiling(True):
-            got = rm._raster_ahead(scene, cams, bs, cpu)
-            assert rm._raster_ahead(dataclasses.replace(scene, samples=4), cams, bs, cpu) == 0
-        if got:
-            assert got % bs == 0 and bs < got <= views and got * size * size <= rm.RASTER_AHEAD_PIXELS
-        else:
-            assert 2 * bs > min(views, rm.RASTER_AHEAD_PIXELS // (size * size))
+        for compiled in (False, True):
+            budget = rm.RASTER_AHEAD_PIXELS if compiled else rm.RASTER_AHEAD_PIXELS_EAGER
+            with compiling(compiled):
+                got = rm._raster_ahead(scene, cams, bs, cpu)
+                assert rm._raster_ahead(dataclasses.replace(scene, samples=4), cams, bs, cpu) == 0
+                if torch.cuda.is_available():
+                    assert rm._raster_ahead(scene, cams, bs, torch.device("cuda")) == 0
+            fits = min(views, budget // (size * size)) // bs * bs  # whole chunks within the budget
+            want = fits if fits > bs and (compiled or views >= 2 * fits) else 0
+            assert got == want, (views, size, bs, compiled)
+            if got:
+                assert got % bs == 0 and bs < got <= views and got * size * size <= budget
+    # the default scene's 16 views in chunks of 4: all at once compiled, two groups of 8 eager
+    cams = Cameras.orbit(16, width=256, height=256)
+    assert rm._raster_ahead(scene, cams, 4, cpu) == 8
+    assert rm._raster_ahead(scene, Cameras.orbit(12, width=256, height=256), 4, cpu) == 0  # a lone group
+    assert rm._raster_ahead(dataclasses.replace(scene, grid=200), cams, 4, cpu) == 0  # a fine grid
     with compiling(True):
-        assert rm._raster_ahead(scene, Cameras.orbit(16, width=256, height=256), 4, cpu) == 16
+        assert rm._raster_ahead(scene, cams, 4, cpu) == 16
         # a fine grid (triangles about a pixel: raster.fine_grid) draws chunk by chunk
         fine = dataclasses.replace(scene, grid=200)
         assert rm._raster_ahead(fine, Cameras.orbit(16, width=256, height=256), 4, cpu) == 0
