@@ -20,7 +20,8 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
+
+from interleave import interleaved
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -82,14 +83,7 @@ def main():
             tr.render(scene, cams, **kw)
             calls[f"{rev}{'' if kw.get('outputs') is None else ' (image only)'}"] = \
                 (lambda tr=tr, scene=scene, cams=cams, kw=kw: tr.render(scene, cams, **kw))
-        times = {k: [] for k in calls}
-        for r in range(args.rounds):
-            for k, fn in calls.items():
-                t0 = time.perf_counter()
-                fn()
-                times[k].append(time.perf_counter() - t0)
-            print(f"\rround {r + 1}/{args.rounds}", end="", file=sys.stderr, flush=True)
-        print(file=sys.stderr)
+        times = interleaved(calls, args.rounds)
         what = f"flat bricks ({args.parallax} parallax" if args.parallax else "default scene (stones"
         print(f"{what}, grid {args.grid}), {args.views} views at {args.size}x{args.size}, "
               f"{args.threads} thread(s), {'compiled' if args.compile else 'eager'}, median of {args.rounds}")

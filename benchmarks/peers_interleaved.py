@@ -17,7 +17,6 @@ import argparse
 import os
 import statistics
 import sys
-import time
 
 os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe reads it when its first screen is made
 
@@ -25,6 +24,7 @@ import torch  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import texrelief as tr  # noqa: E402
+from interleave import interleaved  # noqa: E402
 
 
 def main():
@@ -64,12 +64,7 @@ def main():
     for fn in cases.values():  # warm-up (and compilation)
         fn()
         fn()
-    times = {k: [] for k in cases}
-    for _ in range(args.rounds):
-        for k, fn in cases.items():
-            t0 = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - t0)
+    times = interleaved(cases, args.rounds)
     ms = {k: 1000 * statistics.median(v) / views for k, v in times.items()}
     gl_all, gl_draw = ms["OpenGL, every buffer read back"], ms["OpenGL, draw only"]
     print(f"default scene, {views} views at 256x256, one thread each ({gl.ctx.info['GL_RENDERER']}), "
