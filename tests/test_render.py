@@ -351,6 +351,42 @@ def test_z_buffers_drawn_ahead_give_the_chunks_own_renders(monkeypatch, device):
         assert torch.equal(getattr(ahead, f), getattr(plain, f)), f
 
 
+def test_z_buffers_drawn_ahead_only_where_max_memory_leaves_room(monkeypatch):
+    """The group of z-buffers drawn ahead and its larger blocks are outside estimate_memory's plan:
+    with max_memory, render() draws ahead only where the budget also holds them
+    (render._ahead_bytes), and the images are the same either way."""
+    import sys
+
+    from texrelief.render import estimate_memory, plan_batch
+    rm = sys.modules["texrelief.render"]
+    scene = Scene(material=Material.preset("stones", size=32), grid=16)
+    cams = Cameras.orbit(16, elevation=35.0, distance=2.8, width=256, height=256)
+    starts = []
+    draw = rm._rasterize_views
+
+    def spy(prep, c, sl, chunks):
+        starts.append(sl.start)
+        return draw(prep, c, sl, chunks)
+    monkeypatch.setattr(rm, "_rasterize_views", spy)
+    cpu = torch.device("cpu")
+    bs = plan_batch(scene, cams, None)
+    ahead = rm._raster_ahead(scene, cams, bs, cpu)
+    assert ahead > bs  # eager on a CPU: grouped
+    free = render(scene, cams)
+    assert starts == list(range(0, 16, ahead))
+    need = estimate_memory(scene, cams, bs)["total"] + rm._ahead_bytes(cams, ahead, bs)
+    assert rm._ahead_bytes(cams, ahead, bs) >= ahead * 256 * 256 * 8  # at least the group's z-buffer
+    starts.clear()
+    tight = render(scene, cams, max_memory=need - 1)
+    assert starts == []  # chunk by chunk, each chunk its own z-buffer
+    roomy = render(scene, cams, max_memory=need)
+    assert starts == list(range(0, 16, ahead))
+    assert free.mask.any()
+    for f in ("rgb", "mask", "depth", "normal", "uv"):
+        assert torch.equal(getattr(tight, f), getattr(free, f)), f
+        assert torch.equal(getattr(roomy, f), getattr(free, f)), f
+
+
 def test_raster_ahead_on_a_cpu_in_whole_chunks():
     """The views drawn ahead: none on CUDA, with several samples per pixel, on fine grids or where
     one chunk is all the group would hold; else a multiple of the chunk, at most

@@ -274,6 +274,9 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
         gb = None
         ahead = _raster_ahead(scene, cameras, batch_size, device)
+        if ahead and max_memory is not None and estimate_memory(scene, cameras, batch_size, dtype, fields)["total"] \
+                + _ahead_bytes(cameras, ahead, batch_size) > max_memory:
+            ahead = 0  # (outside the plan: within the budget only where it leaves room for them)
         hw = cameras.height * cameras.width
         zgroup = None
         for s0 in range(0, b, batch_size):
@@ -408,6 +411,13 @@ def _raster_ahead(scene: Scene, cameras: Cameras, batch_size: int, device) -> in
     groups = min(len(cameras), (RASTER_AHEAD_PIXELS if compiled else RASTER_AHEAD_PIXELS_EAGER) // (h * w)) // batch_size
     ahead = groups * batch_size if groups > 1 else 0
     return ahead if compiled or len(cameras) >= 2 * ahead else 0
+
+
+def _ahead_bytes(cameras: Cameras, ahead: int, batch_size: int) -> int:
+    """What drawing ``ahead`` views' z-buffers at once adds to :func:`estimate_memory`'s total:
+    their z-buffer, and blocks as many times larger as the chunks they hold (each more block
+    counted as a whole :data:`_FIXED_BYTES`)."""
+    return ahead * cameras.height * cameras.width * 8 + (ahead // batch_size - 1) * _FIXED_BYTES
 
 
 def _rasterize_views(prep: _Prepared, cams: Cameras, sl: slice, chunks: int) -> torch.Tensor:
