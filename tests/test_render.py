@@ -354,7 +354,8 @@ def test_z_buffers_drawn_ahead_give_the_chunks_own_renders(monkeypatch, device):
 def test_z_buffers_drawn_ahead_only_where_max_memory_leaves_room(monkeypatch):
     """The group of z-buffers drawn ahead and its larger blocks are outside estimate_memory's plan:
     with max_memory, render() draws ahead only where the budget also holds them
-    (render._ahead_bytes), and the images are the same either way."""
+    (render._ahead_bytes), and the images are the same either way. The group is forced here
+    (eager)."""
     import sys
 
     from texrelief.render import estimate_memory, plan_batch
@@ -368,10 +369,9 @@ def test_z_buffers_drawn_ahead_only_where_max_memory_leaves_room(monkeypatch):
         starts.append(sl.start)
         return draw(prep, c, sl, chunks)
     monkeypatch.setattr(rm, "_rasterize_views", spy)
-    cpu = torch.device("cpu")
     bs = plan_batch(scene, cams, None)
-    ahead = rm._raster_ahead(scene, cams, bs, cpu)
-    assert ahead > bs  # eager on a CPU: grouped
+    ahead = 2 * bs
+    monkeypatch.setattr(rm, "_raster_ahead", lambda *a: ahead)  # (compiled on a CPU it groups by itself)
     free = render(scene, cams)
     assert starts == list(range(0, 16, ahead))
     need = estimate_memory(scene, cams, bs)["total"] + rm._ahead_bytes(cams, ahead, bs)
@@ -387,11 +387,10 @@ def test_z_buffers_drawn_ahead_only_where_max_memory_leaves_room(monkeypatch):
         assert torch.equal(getattr(roomy, f), getattr(free, f)), f
 
 
-def test_raster_ahead_on_a_cpu_in_whole_chunks():
-    """The views drawn ahead: none on CUDA, with several samples per pixel, on fine grids or where
-    one chunk is all the group would hold; else a multiple of the chunk, at most
-    RASTER_AHEAD_PIXELS pixels compiled, RASTER_AHEAD_PIXELS_EAGER eager (and eager, only in a
-    batch that holds two such groups)."""
+def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
+    """The views drawn ahead: none eager, with several samples per pixel, on fine grids or where one
+    chunk is all the group would hold; else a multiple of the chunk, at most RASTER_AHEAD_PIXELS
+    pixels."""
     import dataclasses
     import sys
 
@@ -399,27 +398,18 @@ def test_raster_ahead_on_a_cpu_in_whole_chunks():
     rm = sys.modules["texrelief.render"]
     scene = Scene(material=Material.preset("stones", size=32), grid=16)
     cpu = torch.device("cpu")
-    for views, size, bs in [(16, 256, 4), (32, 256, 8), (7, 256, 2), (64, 512, 1), (40, 64, 64), (12, 256, 4)]:
+    for views, size, bs in [(16, 256, 4), (32, 256, 8), (7, 256, 2), (64, 512, 1), (40, 64, 64)]:
         cams = Cameras.orbit(views, width=size, height=size)
-        for compiled in (False, True):
-            budget = rm.RASTER_AHEAD_PIXELS if compiled else rm.RASTER_AHEAD_PIXELS_EAGER
-            with compiling(compiled):
-                got = rm._raster_ahead(scene, cams, bs, cpu)
-                assert rm._raster_ahead(dataclasses.replace(scene, samples=4), cams, bs, cpu) == 0
-                if torch.cuda.is_available():
-                    assert rm._raster_ahead(scene, cams, bs, torch.device("cuda")) == 0
-            fits = min(views, budget // (size * size)) // bs * bs  # whole chunks within the budget
-            want = fits if fits > bs and (compiled or views >= 2 * fits) else 0
-            assert got == want, (views, size, bs, compiled)
-            if got:
-                assert got % bs == 0 and bs < got <= views and got * size * size <= budget
-    # the default scene's 16 views in chunks of 4: all at once compiled, two groups of 8 eager
-    cams = Cameras.orbit(16, width=256, height=256)
-    assert rm._raster_ahead(scene, cams, 4, cpu) == 8
-    assert rm._raster_ahead(scene, Cameras.orbit(12, width=256, height=256), 4, cpu) == 0  # a lone group
-    assert rm._raster_ahead(dataclasses.replace(scene, grid=200), cams, 4, cpu) == 0  # a fine grid
+        assert rm._raster_ahead(scene, cams, bs, cpu) == 0  # eager
+        with compiling(True):
+            got = rm._raster_ahead(scene, cams, bs, cpu)
+            assert rm._raster_ahead(dataclasses.replace(scene, samples=4), cams, bs, cpu) == 0
+        if got:
+            assert got % bs == 0 and bs < got <= views and got * size * size <= rm.RASTER_AHEAD_PIXELS
+        else:
+            assert 2 * bs > min(views, rm.RASTER_AHEAD_PIXELS // (size * size))
     with compiling(True):
-        assert rm._raster_ahead(scene, cams, 4, cpu) == 16
+        assert rm._raster_ahead(scene, Cameras.orbit(16, width=256, height=256), 4, cpu) == 16
         # a fine grid (triangles about a pixel: raster.fine_grid) draws chunk by chunk
         fine = dataclasses.replace(scene, grid=200)
         assert rm._raster_ahead(fine, Cameras.orbit(16, width=256, height=256), 4, cpu) == 0

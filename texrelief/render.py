@@ -37,10 +37,9 @@ PIXELS_PER_CHUNK_CUDA = 1 << 22
 #: working bytes per pixel of a chunk in flight, per byte of the dtype (z-buffer, the drawn pixels'
 #: surface and shading temporaries; measured peak over several scenes, rounded up)
 _WORK_FLOATS = 32
-#: fixed working set: one block of triangles and one block of candidate pixels (on a CPU, also
-#: the z-buffers drawn ahead, :data:`RASTER_AHEAD_PIXELS` of them compiled, 8 MB, half eager, and
-#: their block: a coarse grid has fewer than H W / 2 triangles a view, so under 2^19 triangles
-#: compiled, ~48 MB of records)
+#: fixed working set: one block of triangles and one block of candidate pixels (compiled on a CPU,
+#: also the z-buffers drawn ahead, :data:`RASTER_AHEAD_PIXELS` of them, 8 MB, and their block: a
+#: coarse grid has fewer than H W / 2 triangles a view, so under 2^19 triangles, ~48 MB of records)
 _FIXED_BYTES = 128 << 20
 
 
@@ -389,28 +388,23 @@ def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, kee
 #: coarse grid are drawn in one call, in blocks as many times larger, then shaded chunk by
 #: chunk: a 4-view chunk's triangles fill one block of the rasterizer, and each block pays ~40
 #: compiled calls (one per size class) of Dynamo's fixed overhead (60-90 us each). The default
-#: scene x0.93 compiled on one thread, x0.87 on two. Fine grids (few triangles set up, see
-#: raster.fine_grid) draw chunk by chunk: 4-13% slower in larger blocks
+#: scene x0.93 compiled on one thread, x0.87 on two. Eager draws chunk by chunk: grouped by 4
+#: chunks its peak passed 2x the returned buffers (2.4x, for x0.94); by 2 chunks (with the lean
+#: set-up of raster._setup) it was x0.953 on one thread and x0.903 on two, but the peak of a
+#: 16-view batch (glibc's malloc untuned) came out 1.69x or 2.09-2.13x, run by run (5 runs in
+#: 18), against 1.67-1.72x chunk by chunk. Fine grids (few triangles set up, see
+#: raster.fine_grid) draw chunk by chunk too: 4-13% slower in larger blocks
 RASTER_AHEAD_PIXELS = 1 << 20
-#: eager on a CPU, the same with half as many pixels (2 chunks of the default scene), where the
-#: batch holds at least two such groups: each block's ~40 class calls pay eager's per-op overhead
-#: (~25 ops each). The default scene x0.953 on one thread, x0.903 on two, 32 views x0.905 (with
-#: the set-up's lean temporaries, see raster._setup), at a peak of 1.66-1.70x the returned
-#: buffers (16 and 32 views; 1.39-1.66x chunk by chunk). 4 chunks took it to 2.4x, and a lone
-#: group in a small batch (12 views) to 2.0x
-RASTER_AHEAD_PIXELS_EAGER = 1 << 19
 
 
 def _raster_ahead(scene: Scene, cameras: Cameras, batch_size: int, device) -> int:
     """Views whose z-buffers :func:`render` draws at once, a multiple of ``batch_size`` (0: each
     chunk draws its own)."""
     h, w = cameras.height, cameras.width
-    if torch.device(device).type != "cpu" or scene.samples != 1 or fine_grid(scene.grid, h, w):
+    if not _compile.compiled_on_cpu(device) or scene.samples != 1 or fine_grid(scene.grid, h, w):
         return 0
-    compiled = _compile.compiled_on_cpu(device)
-    groups = min(len(cameras), (RASTER_AHEAD_PIXELS if compiled else RASTER_AHEAD_PIXELS_EAGER) // (h * w)) // batch_size
-    ahead = groups * batch_size if groups > 1 else 0
-    return ahead if compiled or len(cameras) >= 2 * ahead else 0
+    groups = min(len(cameras), RASTER_AHEAD_PIXELS // (h * w)) // batch_size
+    return groups * batch_size if groups > 1 else 0
 
 
 def _ahead_bytes(cameras: Cameras, ahead: int, batch_size: int) -> int:
