@@ -447,6 +447,18 @@ class GLRenderer:
             outs.append(self.read(what))
         return {k: np.stack([o[k] for o in outs]) for k in outs[0]}
 
+    def draw_views(self, views, read: bool = False) -> list:
+        """Draw ``views`` [(eye, target, up, fov_y), ...] one after another, reading every buffer
+        back after each when ``read`` (their :meth:`read` dicts, else nothing), then wait for the
+        context: the peers benchmarks' timed body."""
+        outs = []
+        for eye, target, up, fov in views:
+            self.draw(eye, target, up, fov)
+            if read:
+                outs.append(self.read())
+        self.finish()
+        return outs
+
     def finish(self):
         self.ctx.finish()
 

@@ -46,16 +46,8 @@ def main():
     maps, settings, gl_views = G.from_texrelief(scene, cams)
     gl.set_scene(maps, settings)
 
-    def opengl(readback):
-        def fn():
-            for eye, target, up, fov in gl_views:
-                gl.draw(eye, target, up, fov)
-                if readback:
-                    gl.read()
-            gl.finish()
-        return fn
-
-    cases = {"OpenGL, every buffer read back": opengl(True), "OpenGL, draw only": opengl(False)}
+    cases = {"OpenGL, every buffer read back": lambda: gl.draw_views(gl_views, read=True),
+             "OpenGL, draw only": lambda: gl.draw_views(gl_views)}
     for compiled in (False,) if args.no_compile else (False, True):
         kind = "compiled" if compiled else "eager"
         cases[f"texrelief {kind}, every buffer"] = lambda c=compiled: tr.render(scene, cams, compile=c)

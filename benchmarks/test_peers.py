@@ -103,17 +103,9 @@ def test_texrelief_default_scene(benchmark, one_thread, stones, compile_, buffer
 def test_opengl_default_scene(benchmark, one_thread, gl, readback):
     """The OpenGL peer on the same scene and views (maps and grid uploaded outside the timing)."""
     benchmark.group = "peers-default-256"
-
-    def fn():
-        outs = []
-        for eye, target, up, fov in gl.views:
-            gl.draw(eye, target, up, fov)
-            if readback == "all-buffers":
-                outs.append(gl.read())
-        gl.finish()
-        return outs
     log = []
-    run_views(benchmark, cpu_timed(fn, log), VIEWS, one_thread, rounds=3, readback=readback, **gl_extra(gl))
+    fn = cpu_timed(lambda: gl.draw_views(gl.views, read=readback == "all-buffers"), log)
+    run_views(benchmark, fn, VIEWS, one_thread, rounds=3, readback=readback, **gl_extra(gl))
     record_cpu(benchmark, log)
 
 

@@ -326,24 +326,32 @@ def test_outputs_lower_the_memory_estimate():
     assert estimate_memory(scene, cams, 2, outputs=("uv", "depth"))["outputs"] == 2 * 100 * (6 * 4 + 1)
 
 
-def test_z_buffers_drawn_ahead_give_the_chunks_own_renders(monkeypatch, device):
-    """render() draws the z-buffers of several chunks in one call where texrelief.render._raster_ahead
-    says so (compiled on a CPU); each chunk is then shaded from its slice of them. Forced here
-    (eager, any device), in groups that do not divide the batch: every buffer equals the render
-    whose chunks draw their own."""
+def _drawn_groups(monkeypatch, ahead: int) -> list:
+    """Force render() to draw ``ahead`` views' z-buffers at once (texrelief.render._raster_ahead,
+    which groups by itself compiled on a CPU only) and record each group it draws: the list of
+    ``(first view, views, chunks)``, filled as render() runs."""
     import sys
     rm = sys.modules["texrelief.render"]
-    scene = Scene(material=Material.preset("stones", size=32).to(device), grid=16)
-    cams = Cameras.orbit(7, elevation=35.0, distance=2.8, width=40, height=32)
-    plain = render(scene, cams, batch_size=2)
     groups = []
     draw = rm._rasterize_views
 
     def spy(prep, c, sl, chunks):
         groups.append((sl.start, len(c), chunks))
         return draw(prep, c, sl, chunks)
-    monkeypatch.setattr(rm, "_raster_ahead", lambda *a: 4)
+    monkeypatch.setattr(rm, "_raster_ahead", lambda *a: ahead)
     monkeypatch.setattr(rm, "_rasterize_views", spy)
+    return groups
+
+
+def test_z_buffers_drawn_ahead_give_the_chunks_own_renders(monkeypatch, device):
+    """render() draws the z-buffers of several chunks in one call where texrelief.render._raster_ahead
+    says so (compiled on a CPU); each chunk is then shaded from its slice of them. Forced here
+    (eager, any device), in groups that do not divide the batch: every buffer equals the render
+    whose chunks draw their own."""
+    scene = Scene(material=Material.preset("stones", size=32).to(device), grid=16)
+    cams = Cameras.orbit(7, elevation=35.0, distance=2.8, width=40, height=32)
+    plain = render(scene, cams, batch_size=2)
+    groups = _drawn_groups(monkeypatch, 4)
     ahead = render(scene, cams, batch_size=2)
     assert groups == [(0, 4, 2), (4, 3, 2)]
     assert plain.mask.any()
@@ -362,25 +370,18 @@ def test_z_buffers_drawn_ahead_only_where_max_memory_leaves_room(monkeypatch):
     rm = sys.modules["texrelief.render"]
     scene = Scene(material=Material.preset("stones", size=32), grid=16)
     cams = Cameras.orbit(16, elevation=35.0, distance=2.8, width=256, height=256)
-    starts = []
-    draw = rm._rasterize_views
-
-    def spy(prep, c, sl, chunks):
-        starts.append(sl.start)
-        return draw(prep, c, sl, chunks)
-    monkeypatch.setattr(rm, "_rasterize_views", spy)
     bs = plan_batch(scene, cams, None)
     ahead = 2 * bs
-    monkeypatch.setattr(rm, "_raster_ahead", lambda *a: ahead)  # (compiled on a CPU it groups by itself)
+    groups = _drawn_groups(monkeypatch, ahead)
     free = render(scene, cams)
-    assert starts == list(range(0, 16, ahead))
+    assert [g[0] for g in groups] == list(range(0, 16, ahead))
     need = estimate_memory(scene, cams, bs)["total"] + rm._ahead_bytes(cams, ahead, bs)
     assert rm._ahead_bytes(cams, ahead, bs) >= ahead * 256 * 256 * 8  # at least the group's z-buffer
-    starts.clear()
+    groups.clear()
     tight = render(scene, cams, max_memory=need - 1)
-    assert starts == []  # chunk by chunk, each chunk its own z-buffer
+    assert groups == []  # chunk by chunk, each chunk its own z-buffer
     roomy = render(scene, cams, max_memory=need)
-    assert starts == list(range(0, 16, ahead))
+    assert [g[0] for g in groups] == list(range(0, 16, ahead))
     assert free.mask.any()
     for f in ("rgb", "mask", "depth", "normal", "uv"):
         assert torch.equal(getattr(tight, f), getattr(free, f)), f

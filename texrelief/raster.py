@@ -260,10 +260,7 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     rows = []
 
     def put(x):
-        if rec is not None:
-            rec[len(rows)].copy_(x)
-            x = rec[len(rows)]
-        rows.append(x)
+        rows.append(x if rec is None else rec[len(rows)].copy_(x))
     for j in range(3):  # coefficient a, b, c of e0, e1, e2 and of S = e0 + e1 + e2 (in front where > 0)
         for k in range(3):
             put((e[k][j] * sgn).to(dt))
