@@ -1,4 +1,6 @@
 """Resource limits: the memory estimate, automatic chunking under a budget, and the refusal message."""
+import sys
+
 import pytest
 import torch
 
@@ -62,6 +64,34 @@ def test_refusal_says_what_to_lower():
     cams = Cameras.orbit(64, width=1024, height=1024)
     with pytest.raises(TexreliefError, match=r"needs about .* GiB .* lower the number of views per call, the image size"):
         render(scene, cams, max_memory=1 << 30)
+
+
+def test_without_a_budget_the_memory_the_device_has_splits_the_views_or_refuses(monkeypatch):
+    """max_memory left out: a render whose default chunks would not fit the device's available
+    memory is split further (same images), and one that cannot fit at all is refused before any work,
+    naming the device and its memory (not an allocation failure, or the OOM killer, half-way)."""
+    R = sys.modules["texrelief.render"]  # (the package exports the function under the module's name)
+    mat = Material.preset("bricks", size=32)
+    scene = Scene(material=mat, grid=12)
+    cams = Cameras.orbit(6, width=48, height=40)
+    assert plan_batch(scene, cams, None) == 6
+    free = estimate_memory(scene, cams, 3)["total"]  # room for 3 views in flight, not 6
+    calls = []
+    whole = render(scene, cams, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(6, 6)]  # one chunk: progress is called once, at the end
+    monkeypatch.setattr(R, "available_memory", lambda device: free)
+    chunks = []
+    split = render(scene, cams, progress=lambda done, total: chunks.append(done))
+    assert chunks == [3, 6]
+    assert torch.equal(whole.mask, split.mask) and torch.allclose(whole.rgb, split.rgb, atol=1e-6)
+    # a budget given is the budget: the available memory is not consulted
+    assert render(scene, cams, max_memory=1 << 40, progress=lambda done, total: chunks.append(-done)) is not None
+    assert chunks[2:] == [-6]
+    one_view = estimate_memory(scene, cams, 1)["total"]
+    monkeypatch.setattr(R, "available_memory", lambda device: one_view - 1)
+    with pytest.raises(TexreliefError, match=r"needs about .* GiB .* but the memory available on cpu is .* GiB: "
+                                             r"lower the number of views per call"):
+        render(scene, cams)
 
 
 def test_a_4000_grid_renders_in_bounded_memory():

@@ -357,3 +357,35 @@ def test_near_and_far_literals_of_the_compiled_functions_are_near_and_far():
         d = torch.cat([around(NEAR), around(FAR)])
         assert torch.equal(_depth_in_range(d), (d >= NEAR) & (d <= FAR))
         assert _front(w).tolist() == [False, True, True, False]
+
+
+def test_rasterize_refuses_bad_meshes_naming_the_argument():
+    from texrelief import TexreliefError
+    cams = Cameras.look_at((0, 3, 0), up=(0, 0, -1), width=8, height=6)
+    v = torch.tensor([[-1., 0, -1], [1, 0, -1], [0, 0, 1]])
+    f = torch.tensor([[0, 1, 2]])
+    cases = [
+        (v.half(), f, cams, r"verts must be float32 or float64, got torch.float16"),
+        (v.long(), f, cams, r"verts must be float32 or float64, got torch.int64"),
+        (v[:, :2], f, cams, r"verts must be a \(V, 3\) or \(B, V, 3\) tensor, got \(3, 2\)"),
+        (v.expand(3, -1, -1), f, Cameras.orbit(2, width=8, height=6), r"verts has a batch of 3 but cameras has 2"),
+        (v, torch.tensor([0, 1, 2]), cams, r"faces must be an \(F, 3\) tensor, got \(3,\)"),
+        (v, f.float(), cams, r"faces must be integer vertex indices, got torch.float32"),
+        (v, torch.tensor([[0, 1, 3]]), cams, r"faces holds vertex index 3, outside \[0, 3\)"),
+        (v, torch.tensor([[0, -1, 2]]), cams, r"faces holds vertex index -1, outside \[0, 3\)"),
+        (v, f, "camera", r"cameras must be a Cameras, got str"),
+    ]
+    for verts, faces, c, msg in cases:
+        with pytest.raises(TexreliefError, match=r"rasterize\(\): " + msg):
+            rasterize(verts, faces, c)
+
+
+def test_rasterize_of_no_faces_is_empty_and_int32_faces_are_indices():
+    cams = Cameras.orbit(2, width=8, height=6)
+    v = torch.tensor([[-1., 0, -1], [1, 0, -1], [0, 0, 1]], dtype=torch.float64)
+    empty = rasterize(v, torch.zeros(0, 3, dtype=torch.int64), cams)
+    assert empty.tri_id.shape == (2, 6, 8) and bool((empty.tri_id == -1).all()) and not bool(empty.mask.any())
+    assert empty.bary.shape == (2, 6, 8, 3) and empty.bary.dtype == torch.float64 and not bool(empty.bary.any())
+    a = rasterize(v, torch.tensor([[0, 1, 2]]), cams)
+    b = rasterize(v, torch.tensor([[0, 1, 2]], dtype=torch.int32), cams)
+    assert bool(a.mask.any()) and torch.equal(a.tri_id, b.tri_id) and torch.equal(a.bary, b.bary)

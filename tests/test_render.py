@@ -415,3 +415,29 @@ def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
         fine = dataclasses.replace(scene, grid=200)
         assert rm._raster_ahead(fine, Cameras.orbit(16, width=256, height=256), 4, cpu) == 0
         assert rm._raster_ahead(fine, Cameras.orbit(16, width=512, height=512), 1, cpu) == 4
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_a_precision_below_float32_is_refused_naming_it(dtype):
+    """float16 indices and depths are not exact (a half-precision render used to fail with an
+    IndexError, a bfloat16 one to return NaN images): refused, with what to do instead."""
+    from texrelief import TexreliefError
+    cams = Cameras.orbit(1, width=8, height=8)
+    with pytest.raises(TexreliefError, match=rf"dtype must be torch.float32 or torch.float64, got {dtype}: .*"
+                                             r"render in float32 and convert"):
+        render(Scene(material=Material.neutral(), grid=4), cams, dtype=dtype)
+    # a material of that precision: the message says to pass dtype=
+    with pytest.raises(TexreliefError, match=r"\(the material's; pass dtype=torch.float32\)"):
+        render(Scene(material=Material.preset("stones", size=16, dtype=dtype), grid=4), cams)
+    res = render(Scene(material=Material.preset("stones", size=16, dtype=dtype), grid=4), cams, dtype=torch.float32)
+    assert res.rgb.dtype == torch.float32 and torch.isfinite(res.rgb).all()
+
+
+def test_a_device_torch_cannot_use_is_a_clear_error():
+    from texrelief import TexreliefError
+    scene, cams = Scene(material=Material.neutral(), grid=4), Cameras.orbit(1, width=8, height=8)
+    with pytest.raises(TexreliefError, match=r"render\(\): device 'gpu0' is not usable here"):
+        render(scene, cams, device="gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(TexreliefError, match=r"render\(\): device 'cuda' is not usable here"):
+            render(scene, cams, device="cuda")

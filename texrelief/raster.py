@@ -29,7 +29,8 @@ import torch
 
 from . import _compile
 from ._compile import maybe_compiled
-from .cameras import NEAR, pixel_centre_ndc
+from ._checks import TexreliefError
+from .cameras import NEAR, Cameras, pixel_centre_ndc
 from .grid import Heightfield, lattice_block, lattice_clip_planar
 
 EMPTY = torch.iinfo(torch.int64).max
@@ -875,11 +876,17 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, cameras, triangle_chunk:
         >>> cams = Cameras.look_at((0, 3, 0), up=(0, 0, -1), width=8, height=6)
         >>> rasterize(v, torch.tensor([[0, 1, 2]]), cams).tri_id.shape
         torch.Size([1, 6, 8])
+
+    A :class:`~texrelief.TexreliefError` names the argument that is not as above (a dtype other
+    than float32 / float64, a vertex batch other than 1 or B, a face index outside ``[0, V)``).
     """
-    if verts.dim() == 2:
-        verts = verts[None]
+    verts, faces = _check_mesh(verts, faces, cameras)
     b = len(cameras)
     h, w = cameras.height, cameras.width
+    if faces.shape[0] == 0:  # nothing to draw
+        return Fragments(torch.full((b, h, w), -1, dtype=torch.int64, device=verts.device),
+                         verts.new_zeros(b, h, w, 3), verts.new_zeros(b, h, w),
+                         torch.zeros(b, h, w, dtype=torch.bool, device=verts.device))
     mats = cameras.full_matrix().to(verts.dtype)
     vh = torch.cat([verts, torch.ones_like(verts[..., :1])], -1)  # (Bv, V, 4)
     clip = torch.einsum("bij,bvj->bvi", mats[:, [0, 1, 3]], vh.expand(b, -1, -1))  # (B, V, 3)
@@ -896,3 +903,33 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, cameras, triangle_chunk:
     m = mask[..., None]
     return Fragments(tid, torch.where(m, lam, torch.zeros_like(lam)), torch.where(mask, depth, torch.zeros_like(depth)),
                      mask)
+
+
+def _check_mesh(verts, faces, cameras) -> tuple:
+    """:func:`rasterize`'s arguments checked: ``verts (Bv, V, 3)`` float32/float64 with Bv 1 or
+    B, ``faces (F, 3)`` integer indices in ``[0, V)`` (as int64)."""
+    if not isinstance(cameras, Cameras):
+        raise TexreliefError(f"rasterize(): cameras must be a Cameras, got {type(cameras).__name__}")
+    if not isinstance(verts, torch.Tensor) or verts.dim() not in (2, 3) or verts.shape[-1] != 3:
+        got = tuple(verts.shape) if isinstance(verts, torch.Tensor) else type(verts).__name__
+        raise TexreliefError(f"rasterize(): verts must be a (V, 3) or (B, V, 3) tensor, got {got}")
+    if verts.dtype not in (torch.float32, torch.float64):
+        raise TexreliefError(f"rasterize(): verts must be float32 or float64, got {verts.dtype} (the edge "
+                             "functions and depths need float32 at least)")
+    if verts.dim() == 2:
+        verts = verts[None]
+    if verts.shape[0] not in (1, len(cameras)):
+        raise TexreliefError(f"rasterize(): verts has a batch of {verts.shape[0]} but cameras has "
+                             f"{len(cameras)} views (expected 1 or {len(cameras)})")
+    if not isinstance(faces, torch.Tensor) or faces.dim() != 2 or faces.shape[1] != 3:
+        got = tuple(faces.shape) if isinstance(faces, torch.Tensor) else type(faces).__name__
+        raise TexreliefError(f"rasterize(): faces must be an (F, 3) tensor, got {got}")
+    if faces.dtype.is_floating_point or faces.dtype.is_complex or faces.dtype == torch.bool:
+        raise TexreliefError(f"rasterize(): faces must be integer vertex indices, got {faces.dtype}")
+    if faces.shape[0]:
+        lo, hi = int(faces.min()), int(faces.max())
+        if lo < 0 or hi >= verts.shape[1]:
+            bad = lo if lo < 0 else hi
+            raise TexreliefError(f"rasterize(): faces holds vertex index {bad}, outside [0, {verts.shape[1]}) "
+                                 f"(verts has {verts.shape[1]} vertices)")
+    return verts, faces.to(device=verts.device, dtype=torch.int64)

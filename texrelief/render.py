@@ -44,10 +44,13 @@ _FIXED_BYTES = 128 << 20
 
 
 def available_memory(device) -> int:
-    """Free memory of ``device`` in bytes (MemAvailable on Linux CPUs, cudaMemGetInfo on CUDA)."""
+    """Free memory of ``device`` in bytes: MemAvailable on Linux CPUs (8 GiB where unknown); on
+    CUDA cudaMemGetInfo's free memory plus what torch's caching allocator holds unused (free to
+    torch, not to the driver)."""
     device = torch.device(device)
     if device.type == "cuda":
-        return int(torch.cuda.mem_get_info(device)[0])
+        held = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+        return int(torch.cuda.mem_get_info(device)[0]) + max(0, int(held))
     try:
         with open("/proc/meminfo") as f:
             for line in f:
@@ -56,6 +59,17 @@ def available_memory(device) -> int:
     except OSError:
         pass
     return 8 << 30
+
+
+def _usable_device(device) -> torch.device:
+    """``device`` as a torch.device, or a :class:`~texrelief.TexreliefError` naming it where torch
+    cannot parse it or allocate on it (no CUDA in this build or machine, no such GPU)."""
+    try:
+        device = torch.device(device)
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError, TypeError, ValueError) as e:
+        raise TexreliefError(f"render(): device {str(device)!r} is not usable here: {e}") from None
+    return device
 
 
 def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32, outputs=None) -> dict:
@@ -78,11 +92,12 @@ def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch
 
 
 def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=torch.float32,
-               batch_size: int | None = None, outputs=None) -> int:
+               batch_size: int | None = None, outputs=None, budget: str | None = None) -> int:
     """Views per chunk that keep :func:`estimate_memory` under ``max_memory`` bytes.
 
     Raises :class:`~texrelief.TexreliefError` saying what to lower when even one view
-    per chunk does not fit.
+    per chunk does not fit (``budget``: what the limit is, for that message; default
+    ``max_memory``).
     """
     hw = cameras.height * cameras.width
     b = len(cameras)
@@ -105,8 +120,9 @@ def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=tor
         raise TexreliefError(
             f"render(): needs about {est['total'] / gib:.2f} GiB (buffers returned {est['outputs'] / gib:.2f} GiB, "
             f"maps and grid {est['maps_and_grid'] / gib:.2f} GiB, one view in flight {est['chunk'] / gib:.2f} GiB) "
-            f"but max_memory is {max_memory / gib:.2f} GiB: lower the number of views per call, the image size, "
-            "image.samples or the grid, return fewer buffers (outputs=), or raise --max-memory")
+            f"but {budget or 'max_memory'} is {max_memory / gib:.2f} GiB: lower the number of views per call, "
+            "the image size, image.samples or the grid, return fewer buffers (outputs=)"
+            + (", or raise --max-memory" if budget is None else ""))
     return bs
 
 
@@ -225,15 +241,19 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     Args:
         scene: the :class:`~texrelief.scene.Scene` (its material's device and dtype by default).
         cameras: B views; the material must have 1 or B elements.
-        device, dtype: override the material's.
+        device, dtype: override the material's; dtype float32 or float64 (a
+            :class:`~texrelief.TexreliefError` names any other, and a device torch cannot use).
         batch_size: views rendered at once (default: :data:`PIXELS_PER_CHUNK` pixels per chunk
             on a CPU, wider with more threads for large batches, :data:`PIXELS_PER_CHUNK_CUDA` on CUDA).
         keep_gbuffer: also return the raw G-buffer.
-        progress: optional callable ``progress(done_views, total_views)``.
+        progress: optional callable ``progress(done_views, total_views)``, called after each
+            chunk of views (once, with ``(B, B)``, where they are rendered in one chunk).
         compile: run the hot stages through ``torch.compile`` (see :mod:`texrelief._compile`;
             the first call compiles for tens of seconds).
         max_memory: memory budget in bytes: views are split into smaller chunks to stay under it,
             or a :class:`~texrelief.TexreliefError` says what to lower (see :func:`estimate_memory`).
+            Default: the memory :func:`available_memory` finds on ``device`` when the render is called
+            (the default chunks, split further only where they would not fit).
         outputs: the buffers to return besides ``rgb`` and ``mask`` (names of
             :class:`RenderResult` fields: ``depth``, ``position``, ``normal``, ``uv``, ``albedo``,
             ``ao``, ``coverage``); default all. The others are None, neither written nor held in
@@ -252,10 +272,14 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         raise TexreliefError(f"render(): scene must be a Scene, got {type(scene).__name__}")
     if not isinstance(cameras, Cameras):
         raise TexreliefError(f"render(): cameras must be a Cameras, got {type(cameras).__name__}")
-    device = torch.device(device) if device is not None else scene.material.device
-    dtype = dtype or scene.material.dtype
-    if not dtype.is_floating_point:
-        raise TexreliefError(f"render(): dtype must be floating point, got {dtype}")
+    device = _usable_device(device if device is not None else scene.material.device)
+    given, dtype = dtype, dtype or scene.material.dtype
+    if dtype not in (torch.float32, torch.float64):
+        raise TexreliefError(
+            f"render(): dtype must be torch.float32 or torch.float64, got {dtype}"
+            + (" (the material's; pass dtype=torch.float32)" if given is None else "")
+            + ": the rasterizer's pixel indices and depths need float32 at least; render in float32 and "
+              "convert the result (e.g. result.rgb.half())")
     b = len(cameras)
     m = scene.material.batch_size
     if m not in (1, b):
@@ -265,10 +289,18 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
     fields = _outputs(outputs)
     batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields)
+    if max_memory is None:  # no budget: still within what the device has, split or refused before any work
+        free = available_memory(device)
+        if estimate_memory(scene, cameras, batch_size, dtype, fields)["total"] > free:
+            batch_size = plan_batch(scene, cameras, free, dtype, batch_size, fields,
+                                    budget=f"the memory available on {device}")
     with _flush_denormals(), compiling(compile):
         prep = _Prepared(scene, device, dtype)
         if batch_size >= b:
-            return _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer, fields)
+            res = _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer, fields)
+            if progress is not None:
+                progress(b, b)
+            return res
         # the whole result, allocated once; each chunk of views is assembled straight into its slice
         out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
         gb = None
