@@ -100,3 +100,28 @@ def test_derive_normal_and_ao_from_the_height_map(tmp_path):
     (tmp_path / "b.json").write_text(json.dumps({"material": {"height": "h.png", "derive": ["albedo"]}}))
     with pytest.raises(SceneError, match="material.derive"):
         load_scene(tmp_path / "b.json")
+
+
+def test_integer_tensors_scale_as_their_files_do_and_others_are_refused(tmp_path):
+    """from_tensors of a decoded image (uint8, uint16 arrays, channels first) gives the maps
+    Material.load gives of the file; integer types with no image scale, bool and paths are refused."""
+    from texrelief import TexreliefError
+    g = np.random.default_rng(3)
+    rgb8 = g.integers(0, 256, size=(5, 7, 3), dtype=np.uint8)
+    rgb16 = g.integers(0, 65536, size=(5, 7, 3), dtype=np.uint16)
+    iio.imwrite(tmp_path / "a8.png", rgb8)
+    write16(tmp_path / "a16.png", rgb16)
+    for arr, path in ((rgb8, "a8.png"), (rgb16, "a16.png")):
+        want = Material.load(albedo=tmp_path / path, height=tmp_path / path)
+        chw = np.ascontiguousarray(arr.transpose(2, 0, 1))
+        got = Material.from_tensors(albedo=chw, height=chw)
+        assert torch.equal(got.albedo, want.albedo) and torch.equal(got.height, want.height), path
+        assert float(got.albedo.max()) <= 1.0 and float(got.albedo.max()) > 0.9
+    assert torch.equal(Material.from_tensors(ao=torch.from_numpy(rgb8[..., 0])).ao[0, 0],
+                       torch.from_numpy(rgb8[..., 0]).float() / 255)
+    for bad, msg in ((torch.randint(0, 255, (3, 4, 4)), "a map of torch.int64 has no known scale"),
+                     (torch.ones(4, 4, dtype=torch.bool), "a map of torch.bool has no known scale"),
+                     ("albedo.png", "expected a tensor or array, got the path 'albedo.png'"),
+                     (object(), "expected a tensor or array, got object")):
+        with pytest.raises(TexreliefError, match=r"Material\.albedo: " + msg):
+            Material.from_tensors(albedo=bad)

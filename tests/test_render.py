@@ -441,3 +441,15 @@ def test_a_device_torch_cannot_use_is_a_clear_error():
     if not torch.cuda.is_available():
         with pytest.raises(TexreliefError, match=r"render\(\): device 'cuda' is not usable here"):
             render(scene, cams, device="cuda")
+
+
+def test_cameras_iterate_and_index_like_a_sequence():
+    cams = Cameras.orbit(3, width=8, height=8)
+    views = list(cams)
+    assert len(views) == 3 and all(len(v) == 1 for v in views)
+    for i, v in enumerate(views):
+        assert torch.equal(v.eye, cams.eye[i:i + 1]) and torch.equal(v.eye, cams[i - 3].eye)
+    for bad in (3, -4):
+        with pytest.raises(IndexError, match=rf"Cameras: view {bad} out of range for 3 views"):
+            cams[bad]
+    assert torch.equal(cams[[2, 0]].eye, cams.eye[[2, 0]]) and len(cams[1:]) == 2

@@ -170,12 +170,22 @@ class Cameras:
                                width, height, device, dtype)
 
     # ------------------------------------------------------------------ batch protocol
+    def __iter__(self):
+        """The views one by one, each a Cameras of one."""
+        return (self[i] for i in range(len(self)))
+
     def __len__(self) -> int:
         return self.eye.shape[0]
 
     def __getitem__(self, idx) -> "Cameras":
-        if isinstance(idx, int):
-            idx = slice(idx, idx + 1) if idx != -1 else slice(-1, None)
+        """The views ``idx`` (an int: that view alone, as a Cameras of one; a slice, a list or a
+        tensor of indices). An int outside ``[-B, B)`` raises IndexError, which ends iteration."""
+        if isinstance(idx, int) and not isinstance(idx, bool):
+            n = len(self)
+            if not -n <= idx < n:
+                raise IndexError(f"Cameras: view {idx} out of range for {n} views")
+            idx = idx % n
+            idx = slice(idx, idx + 1)
         return Cameras(self.eye[idx], self.target[idx], self.up[idx], self.fov_y[idx], self.width, self.height,
                        self.pixel_offset)
 

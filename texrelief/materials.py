@@ -138,16 +138,19 @@ class Material:
                      flip_green=False, device=None, dtype=torch.float32) -> "Material":
         """Build a material from tensors; a missing map is neutral.
 
-        Each tensor may be ``(H, W)``, ``(C, H, W)`` or ``(M, C, H, W)``; an
+        Each tensor (or array) may be ``(H, W)``, ``(C, H, W)`` or ``(M, C, H, W)``; an
         albedo with one channel is broadcast to RGB, a height / ao with more
-        than one keeps its first channel.
+        than one keeps its first channel. Float values are used as they are (SCENE.md:
+        maps hold [0, 1]); uint8 and uint16 ones are scaled to [0, 1] as image files are
+        (``x / 255``, ``x / 65535``), so a decoded image gives what :meth:`load` of its
+        file does. Other integer or bool maps are refused (their scale is unknown).
         """
         maps, given = {}, []
         for n, t in (("albedo", albedo), ("height", height), ("normal", normal), ("ao", ao)):
             if t is None:
                 maps[n] = neutral_map(n, device, dtype)
                 continue
-            t = torch.as_tensor(t)
+            t = _map_values(t, n)
             dev = device if device is not None else t.device
             maps[n] = _to_channels(t.to(device=dev, dtype=dtype), n)
             given.append(n)
@@ -169,6 +172,25 @@ class Material:
         """A built-in procedural material (see :mod:`texrelief.presets`)."""
         from .presets import preset
         return preset(name, size=size, device=device, dtype=dtype)
+
+
+def _map_values(t, name: str) -> torch.Tensor:
+    """A map given as a tensor or array, as floats: uint8 / uint16 scaled to [0, 1] like
+    :func:`read_image` (in float32), floats unchanged; anything else refused naming the map."""
+    if isinstance(t, (str, bytes, os.PathLike)):
+        raise TexreliefError(f"Material.{name}: expected a tensor or array, got the path {t!r} "
+                             "(Material.load reads image files)")
+    try:
+        t = torch.as_tensor(t)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise TexreliefError(f"Material.{name}: expected a tensor or array, got {type(t).__name__} ({e})") from None
+    scale = {torch.uint8: 255.0, getattr(torch, "uint16", torch.uint8): 65535.0}.get(t.dtype)
+    if scale is not None:
+        return t.to(torch.float32) / scale
+    if not t.dtype.is_floating_point:
+        raise TexreliefError(f"Material.{name}: a map of {t.dtype} has no known scale: give floats in [0, 1], "
+                             "or uint8 (0-255) or uint16 (0-65535) values")
+    return t
 
 
 def _to_channels(t: torch.Tensor, name: str) -> torch.Tensor:
