@@ -123,3 +123,36 @@ def test_bench_prints_views_per_second():
     line = [l for l in r.stdout.splitlines() if l.strip().startswith("default")][0]
     assert float(line.split()[1]) > 0 and "views/s" in line
     assert run("bench", "--rounds", "0").returncode == 2
+
+
+def test_an_out_folder_that_cannot_be_made_is_refused_before_any_work(tmp_path):
+    (tmp_path / "afile").write_text("a file, not a folder")
+    p = small_scene(tmp_path)
+    for cmd in (["render", str(p), "--out", str(tmp_path / "afile" / "o")],
+                ["figures", "--out", str(tmp_path / "afile" / "f"), "--no-study"],
+                ["figures", "--out", str(tmp_path / "f"), "--docs", str(tmp_path / "afile" / "d"), "--no-study"],
+                ["generate", "--out", str(tmp_path / "afile" / "d"), "--count", "2"]):
+        r = run(*cmd)
+        flag = "--docs" if "--docs" in cmd else "--out"
+        assert r.returncode == 2, cmd
+        assert f"error: {flag} " in r.stderr and "cannot create the folder" in r.stderr, r.stderr
+        assert str(tmp_path / "afile") in r.stderr and "Traceback" not in r.stderr
+        assert "rendered" not in r.stdout  # refused before the renders
+        assert sorted(os.listdir(tmp_path)) == ["afile", "scene.json"], cmd  # nothing made, no temporary left
+
+
+def test_a_failed_write_exits_1_naming_the_file_and_keeps_the_folder(tmp_path, monkeypatch, capsys):
+    import errno
+    from texrelief import cli
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("earlier work")
+
+    def full_disk(path, **arrays):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    monkeypatch.setattr(np, "savez", full_disk)
+    assert cli.main(["render", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "texrelief render: error: No space left on device: " in err and "buffers.npz" in err
+    assert os.listdir(out) == ["keep.txt"] and (out / "keep.txt").read_text() == "earlier work"
+    assert sorted(os.listdir(tmp_path)) == ["out"]  # the temporary folder removed

@@ -98,6 +98,10 @@ def main(argv=None) -> int:
     except TexreliefError as e:
         print(f"texrelief {args.command}: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except OSError as e:  # the disk, a file the command writes or reads: no traceback, the file named
+        where = f": {e.filename}" if e.filename else ""
+        print(f"texrelief {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"texrelief {args.command}: interrupted", file=sys.stderr)
         return 130
@@ -140,10 +144,11 @@ def _render(args) -> int:
     import torch
 
     from ._checks import TexreliefError
-    from .output import atomic_dir, contact_sheet, write_png, write_result
+    from .output import atomic_dir, check_out_dir, contact_sheet, write_png, write_result
     from .render import NPZ_OUTPUTS, render
     from .scene import load_scene, scene_from_dict
 
+    check_out_dir(args.out)  # before any work
     if args.batch is not None and args.batch < 1:
         raise TexreliefError(f"--batch: expected a positive number of views, got {args.batch}")
     if args.threads is not None:

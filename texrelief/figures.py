@@ -32,7 +32,7 @@ import torch
 from ._checks import TexreliefError
 from .cameras import Cameras
 from .materials import Material
-from .output import atomic_dir, write_png
+from .output import atomic_dir, check_out_dir, write_png
 from .panels import Figure, FigureSet, Panel, compose, rgb_image, write_docs_copies
 from .render import RenderResult, render
 from .scene import Parallax, Scene
@@ -381,6 +381,9 @@ def make_figures(out_dir, size: int = 384, fine_grid: int = 1000, texture_size: 
         except ModuleNotFoundError:
             raise TexreliefError("figures: the parallax error plot needs matplotlib (pip install "
                                  "'texrelief[plots]'), or skip the study (study=False, --no-study)") from None
+    check_out_dir(out_dir)  # (and docs_dir) writable: checked before the renders, not after
+    if docs_dir is not None:
+        check_out_dir(docs_dir, "--docs")
     t0 = time.perf_counter()
     mk = _Maker(size, fine_grid, texture_size, device, timing_repeats)
     steps = [mk.fig04, mk.fig05, mk.fig07, mk.fig08_09, mk.fig11, mk.grazing, mk.fig14]

@@ -134,7 +134,11 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
     out = os.path.abspath(os.fspath(out))
     if os.path.exists(out) and not os.path.isdir(out):
         raise TexreliefError(f"--out {out}: exists and is not a folder")
-    os.makedirs(out, exist_ok=True)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:  # nothing written yet: a bad --out, not a failure to resume from
+        raise TexreliefError(f"--out {out}: cannot create the folder {e.filename or out} ({e.strerror or e})") \
+            from None
     run = run_id(spec, lay.shard_size, compress)
     _check_folder(out, lay, run)
     man = _read_sidecar(os.path.join(out, MANIFEST))

@@ -65,6 +65,37 @@ def write_result(out_dir, result, stem: str = "rgb", npz: bool = True) -> list:
     return files
 
 
+def _temporary_beside(out_dir: str, flag: str = "--out") -> str:
+    """A new temporary folder beside the absolute path ``out_dir`` (its parents created), or a
+    :class:`~texrelief.TexreliefError` naming ``flag`` and ``out_dir`` and why it cannot be
+    written there."""
+    from ._checks import TexreliefError
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise TexreliefError(f"{flag} {out_dir}: exists and is not a folder")
+    if os.path.isdir(out_dir) and not os.access(out_dir, os.W_OK):
+        raise TexreliefError(f"{flag} {out_dir}: the folder is not writable")
+    parent = os.path.dirname(out_dir)
+    try:
+        os.makedirs(parent, exist_ok=True)
+    except OSError as e:
+        raise TexreliefError(f"{flag} {out_dir}: cannot create the folder {e.filename or parent} "
+                             f"({e.strerror or e})") from None
+    try:
+        return tempfile.mkdtemp(prefix=f".{os.path.basename(out_dir)}.tmp-", dir=parent)
+    except OSError as e:
+        raise TexreliefError(f"{flag} {out_dir}: cannot write in {parent} ({e.strerror or e})") from None
+
+
+def check_out_dir(out_dir, flag: str = "--out") -> str:
+    """The absolute path of ``out_dir``, once it is known that :func:`atomic_dir` can write
+    there (a temporary folder beside it is made and removed); else a
+    :class:`~texrelief.TexreliefError` naming it (after ``flag``, the option that gave it).
+    For commands to call before long work."""
+    out_dir = os.path.abspath(os.fspath(out_dir))
+    os.rmdir(_temporary_beside(out_dir, flag))
+    return out_dir
+
+
 @contextlib.contextmanager
 def atomic_dir(out_dir):
     """Yield a temporary folder beside ``out_dir``; on success its files move into ``out_dir``.
@@ -75,12 +106,7 @@ def atomic_dir(out_dir):
     one by one, atomically.
     """
     out_dir = os.path.abspath(os.fspath(out_dir))
-    parent = os.path.dirname(out_dir)
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        from ._checks import TexreliefError
-        raise TexreliefError(f"--out {out_dir}: exists and is not a folder")
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out_dir)}.tmp-", dir=parent)
+    tmp = _temporary_beside(out_dir)
     try:
         yield tmp
         if not os.path.exists(out_dir):
