@@ -179,3 +179,35 @@ def test_encode_decode_round_trip_and_same_bytes():
     assert back["params"] == smp["params"]
     stored = encode_sample(smp, compress=False)
     assert len(stored["npz"]) > len(raw["npz"]) and torch.equal(decode_sample(stored)["depth"], smp["depth"])
+
+
+def test_datasets_check_their_arguments_when_built_and_indices_are_integers():
+    import numpy as np
+    from texrelief import TexreliefError
+    from texrelief.bench import run_bench
+    spec = {"grid": 4, "image": {"width": 8, "height": 8}}
+    for cls in (RenderDataset, RenderIterableDataset):
+        name = cls.__name__
+        with pytest.raises(TexreliefError, match=rf"{name}\(\): device 'gpu0' is not usable here"):
+            cls(spec, device="gpu0")
+        if not torch.cuda.is_available():
+            with pytest.raises(TexreliefError, match=rf"{name}\(\): device 'cuda' is not usable here"):
+                cls(spec, device="cuda")
+        for bad in (0, -2, 1.5, True):
+            with pytest.raises(TexreliefError, match=rf"{name}\(\): batch_size: expected an integer"):
+                cls(spec, batch_size=bad)
+    ds = RenderDataset(spec, length=3)
+    for bad in (1.5, "1", True, None):
+        with pytest.raises(TypeError, match="RenderDataset: an index must be an integer"):
+            ds[bad]
+    a = ds[2]
+    for same in (np.int64(2), torch.tensor(2), -1):  # numpy and 0-d torch integers, negative from the end
+        assert torch.equal(ds[same]["rgb"], a["rgb"])
+    with pytest.raises(TexreliefError, match=r"collate\(\): no samples"):
+        collate([])
+    for kw, msg in (({"rounds": 0}, "--rounds: expected a positive number, got 0"),
+                    ({"threads": 0}, "--threads: expected a positive number, got 0"),
+                    ({"cases": ["nope"]}, "--case: unknown case 'nope'"),
+                    ({"device": "gpu0"}, "bench: device 'gpu0' is not usable here")):
+        with pytest.raises(TexreliefError, match=msg):
+            run_bench(quick=True, out=lambda *a: None, **kw)

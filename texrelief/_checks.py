@@ -71,6 +71,18 @@ def check_int(value: Any, where: str, lo: int | None = None, hi: int | None = No
     return int(value)
 
 
+def usable_device(device, where: str):
+    """``device`` as a ``torch.device``, or a :class:`TexreliefError` saying ``where`` it was given
+    when torch cannot parse it or allocate on it (no CUDA in this build or machine, no such GPU)."""
+    import torch
+    try:
+        dev = torch.device(device)
+        torch.empty(0, device=dev)
+    except (RuntimeError, AssertionError, TypeError, ValueError) as e:
+        raise TexreliefError(f"{where}: device {str(device)!r} is not usable here: {e}") from None
+    return dev
+
+
 def check_bool(value: Any, where: str) -> bool:
     if not isinstance(value, bool):
         raise SceneError(f"{where}: expected true or false, got {type(value).__name__} {value!r}")

@@ -52,8 +52,16 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
     """Time each case; returns ``{case: views_per_s}`` and prints a line per case."""
     import torch
 
+    from ._checks import TexreliefError, usable_device
     from .render import render
-    device = torch.device(device)
+    device = usable_device(device, "bench")
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+        raise TexreliefError(f"--rounds: expected a positive number, got {rounds!r}")
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise TexreliefError(f"--threads: expected a positive number, got {threads!r}")
+    unknown = [c for c in (cases or []) if c not in CASES]
+    if unknown:
+        raise TexreliefError(f"--case: unknown case {unknown[0]!r} (expected one of {', '.join(CASES)})")
     if threads:
         torch.set_num_threads(threads)
 
@@ -97,12 +105,7 @@ def add_cli(sub) -> None:
 
 
 def _main(args) -> int:
-    from ._checks import TexreliefError
     from .cli import device_from_name
-    if args.rounds < 1:
-        raise TexreliefError(f"--rounds: expected a positive number, got {args.rounds}")
-    if args.threads is not None and args.threads < 1:
-        raise TexreliefError(f"--threads: expected a positive number, got {args.threads}")
     run_bench(device_from_name(args.device), args.threads, args.compile, args.quick, args.rounds, args.case)
     return 0
 

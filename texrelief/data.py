@@ -27,6 +27,7 @@ import hashlib
 import io
 import json
 import math
+import operator
 import zipfile
 from dataclasses import dataclass, replace
 from typing import Sequence
@@ -34,7 +35,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ._checks import TexreliefError, check_int
+from ._checks import TexreliefError, check_int, usable_device
 from .cameras import Cameras
 from .materials import Material
 from .render import render
@@ -213,6 +214,11 @@ def _sample(spec, p: SampleParams, scene, cam, res, b, k, e) -> dict:
 
 # ----------------------------------------------------------------------------- datasets
 
+def _batch_size(batch_size, where: str) -> int | None:
+    """A dataset's ``batch_size`` (views per render call): None or an integer >= 1."""
+    return None if batch_size is None else check_int(batch_size, f"{where}: batch_size", lo=1)
+
+
 class RenderDataset(torch.utils.data.Dataset):
     """Map-style dataset: item ``i`` is sample ``start + i`` of ``spec``, rendered when asked for.
 
@@ -236,14 +242,19 @@ class RenderDataset(torch.utils.data.Dataset):
         self.spec = as_spec(spec)
         self.length = check_int(length, "RenderDataset(): length", lo=0)
         self.start = check_int(start, "RenderDataset(): start", lo=0)
-        self.device = device
-        self.batch_size = batch_size
+        self.device = usable_device(device, "RenderDataset()")
+        self.batch_size = _batch_size(batch_size, "RenderDataset()")
 
     def __len__(self) -> int:
         return self.length
 
     def _index(self, i) -> int:
-        i = int(i)
+        try:
+            if isinstance(i, bool):
+                raise TypeError
+            i = operator.index(i)  # ints, numpy and 0-d torch integers; not floats or bools
+        except TypeError:
+            raise TypeError(f"RenderDataset: an index must be an integer, got {type(i).__name__} {i!r}") from None
         if i < 0:
             i += self.length
         if not 0 <= i < self.length:
@@ -279,8 +290,8 @@ class RenderIterableDataset(torch.utils.data.IterableDataset):
         self.chunk = check_int(chunk, "RenderIterableDataset(): chunk", lo=1)
         self.world_size = check_int(world_size, "RenderIterableDataset(): world_size", lo=1)
         self.rank = check_int(rank, "RenderIterableDataset(): rank", lo=0, hi=self.world_size - 1)
-        self.device = device
-        self.batch_size = batch_size
+        self.device = usable_device(device, "RenderIterableDataset()")
+        self.batch_size = _batch_size(batch_size, "RenderIterableDataset()")
 
     def __len__(self) -> int:
         if self.count is None:
@@ -308,6 +319,8 @@ class RenderIterableDataset(torch.utils.data.IterableDataset):
 def collate(samples: Sequence[dict]) -> dict:
     """DataLoader ``collate_fn``: tensors stacked (all samples of one image size), ``index`` a tensor,
     ``key``, ``material`` and ``params`` lists."""
+    if not samples:
+        raise TexreliefError("collate(): no samples")
     out = {}
     for k in samples[0]:
         vals = [s[k] for s in samples]

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 
 from . import _compile
-from ._checks import TexreliefError
+from ._checks import TexreliefError, usable_device
 from ._compile import compiling
 from .cameras import Cameras
 from .gbuffer import GBuffer, Surface, grid_surface, per_pixel
@@ -59,17 +59,6 @@ def available_memory(device) -> int:
     except OSError:
         pass
     return 8 << 30
-
-
-def _usable_device(device) -> torch.device:
-    """``device`` as a torch.device, or a :class:`~texrelief.TexreliefError` naming it where torch
-    cannot parse it or allocate on it (no CUDA in this build or machine, no such GPU)."""
-    try:
-        device = torch.device(device)
-        torch.empty(0, device=device)
-    except (RuntimeError, AssertionError, TypeError, ValueError) as e:
-        raise TexreliefError(f"render(): device {str(device)!r} is not usable here: {e}") from None
-    return device
 
 
 def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32, outputs=None) -> dict:
@@ -272,7 +261,7 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         raise TexreliefError(f"render(): scene must be a Scene, got {type(scene).__name__}")
     if not isinstance(cameras, Cameras):
         raise TexreliefError(f"render(): cameras must be a Cameras, got {type(cameras).__name__}")
-    device = _usable_device(device if device is not None else scene.material.device)
+    device = usable_device(device if device is not None else scene.material.device, "render()")
     given, dtype = dtype, dtype or scene.material.dtype
     if dtype not in (torch.float32, torch.float64):
         raise TexreliefError(
