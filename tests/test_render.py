@@ -1,5 +1,6 @@
 """render(): the conventions of SCENE.md against independent, analytic truth."""
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -453,3 +454,74 @@ def test_cameras_iterate_and_index_like_a_sequence():
         with pytest.raises(IndexError, match=rf"Cameras: view {bad} out of range for 3 views"):
             cams[bad]
     assert torch.equal(cams[[2, 0]].eye, cams.eye[[2, 0]]) and len(cams[1:]) == 2
+
+
+def _fresh(mat):
+    """The same maps in a new material (nothing prepared)."""
+    return Material(mat.albedo.clone(), mat.height.clone(), mat.normal.clone(), mat.ao.clone(), name=mat.name,
+                    flip_green=mat.flip_green, given=mat.given)
+
+
+def test_a_material_keeps_its_prepared_maps_and_sees_changes_made_in_place(monkeypatch):
+    """The second render of a material reuses the padded textures and heightfield the first built
+    (none is built again), gives the images of a fresh material, and an in-place change of a map
+    is seen by the next render."""
+    rm = sys.modules["texrelief.render"]
+    built = []
+    real = rm.prepare_packed
+    monkeypatch.setattr(rm, "prepare_packed", lambda *a, **k: built.append(1) or real(*a, **k))
+    mat = Material.preset("stones", size=32)
+    scene = Scene(material=mat, grid=12)
+    cams = Cameras.orbit(2, width=32, height=24)
+    first = render(scene, cams)
+    assert len(built) == 1 and len(mat._prepared) == 3  # height, packed maps, heightfield
+    again = render(scene, cams)
+    assert len(built) == 1  # reused
+    fresh = render(Scene(material=_fresh(mat), grid=12), cams)
+    assert len(built) == 2  # (the fresh material's)
+    for f in ("rgb", "depth", "normal", "uv"):
+        assert torch.equal(getattr(again, f), getattr(first, f)) and torch.equal(getattr(again, f), getattr(fresh, f))
+    with torch.no_grad():
+        mat.albedo.mul_(0.5)  # in place: the albedo's version changes
+        mat.height.pow_(2)
+    changed = render(scene, cams)
+    assert len(built) == 3
+    want = render(Scene(material=_fresh(mat), grid=12), cams)
+    assert torch.equal(changed.rgb, want.rgb) and torch.equal(changed.depth, want.depth)
+    assert not torch.equal(changed.rgb, first.rgb) and not torch.equal(changed.depth, first.depth)
+
+
+def test_what_a_material_keeps_is_bounded_and_nothing_is_kept_for_gradients(monkeypatch):
+    from texrelief.materials import PREPARED_KEPT
+    rm = sys.modules["texrelief.render"]
+    mat = Material.preset("stones", size=16)
+    cams = Cameras.orbit(1, width=16, height=16)
+    for grid in range(2, 12):
+        render(Scene(material=mat, grid=grid), cams)
+        assert len(mat._prepared) <= PREPARED_KEPT
+    monkeypatch.setattr(rm, "HEIGHTFIELD_KEPT", 12 ** 2)  # grids above 11 x 11: made again each render
+    mat2 = Material.preset("stones", size=16)
+    render(Scene(material=mat2, grid=12), cams)
+    assert [k[0] for k in mat2._prepared] == ["height", "maps"]
+    # maps that require grad: each render builds its own graph, so two backward passes work
+    h = Material.preset("stones", size=16).height.clone().requires_grad_(True)
+    gm = Material.from_tensors(albedo=torch.full((3, 4, 4), 0.7), height=h)
+    for _ in range(2):
+        render(Scene(material=gm, grid=6), cams).rgb.sum().backward()
+    # only what does not come from the height map is kept (the albedo, normal and ao texture)
+    assert [k[0] for k in gm._prepared] == ["maps"] and h.grad is not None and bool(h.grad.abs().sum() > 0)
+
+
+def test_material_to_is_the_material_itself_where_nothing_changes():
+    mat = Material.preset("stones", size=16)
+    assert mat.to() is mat and mat.to(device="cpu", dtype=torch.float32) is mat
+    m64 = mat.to(dtype=torch.float64)
+    assert m64 is not mat and m64.dtype == torch.float64 and len(m64._prepared) == 0
+    assert m64.to(dtype=torch.float64) is m64
+    import copy
+    import pickle
+    render(Scene(material=mat, grid=4), Cameras.orbit(1, width=8, height=8))
+    assert len(mat._prepared) == 3
+    for other in (pickle.loads(pickle.dumps(mat)), copy.copy(mat), copy.deepcopy(mat)):
+        assert len(other._prepared) == 0 and other._prepared is not mat._prepared
+        assert torch.equal(other.albedo, mat.albedo) and other.given == mat.given and other.name == mat.name

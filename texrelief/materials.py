@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import struct
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
@@ -27,6 +28,9 @@ import torch
 from ._checks import MapError, TexreliefError
 
 MAP_NAMES = ("albedo", "height", "normal", "ao")
+#: values a material keeps of what renders prepared from it (see :meth:`Material._cached`): its
+#: padded height map, its packed textures (for up to two filterings or sets of maps) and a heightfield
+PREPARED_KEPT = 4
 MAP_CHANNELS = {"albedo": 3, "height": 1, "normal": 3, "ao": 1}
 #: Neutral value of each map (SCENE.md): as stored in the file, in [0, 1].
 NEUTRAL = {"albedo": (1.0, 1.0, 1.0), "height": (0.0,), "normal": (0.5, 0.5, 1.0), "ao": (1.0,)}
@@ -65,6 +69,9 @@ class Material:
     name: str = "neutral"
     flip_green: bool = False
     given: tuple = field(default=())
+    #: what renders prepared from the maps (padded textures, mip chains, the heightfield), for the
+    #: next render of this material (see :meth:`_cached`); not a field of the material's value
+    _prepared: OrderedDict = field(default_factory=OrderedDict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         m = None
@@ -98,8 +105,43 @@ class Material:
         return self.albedo.dtype
 
     def to(self, device=None, dtype=None) -> "Material":
-        """A copy on ``device`` / in ``dtype``."""
+        """A copy on ``device`` / in ``dtype``; the material itself where every map is already
+        there (as ``torch.Tensor.to``), so that what a render prepared from it is kept."""
+        want = None if device is None else torch.device(device)
+        if want is not None and want.type == "cuda" and want.index is None and torch.cuda.is_available():
+            want = torch.device("cuda", torch.cuda.current_device())
+        if all((want is None or t.device == want) and (dtype is None or t.dtype == dtype)
+               for t in (getattr(self, n) for n in MAP_NAMES)):
+            return self
         return replace(self, **{n: getattr(self, n).to(device=device, dtype=dtype) for n in MAP_NAMES})
+
+    def __getstate__(self) -> dict:  # (pickles and copies carry the maps, not what was prepared from them)
+        return {**self.__dict__, "_prepared": OrderedDict()}
+
+    def __setstate__(self, state: dict) -> None:
+        for k, v in state.items():
+            object.__setattr__(self, k, v)
+
+    def _cached(self, key: tuple, names, build):
+        """``build()``, kept for the next call with ``key`` as long as the maps ``names`` are
+        unchanged: an in-place change through torch bumps a tensor's version, and the next call
+        builds again (a write behind torch's back, through a numpy view of a map, is not seen).
+        Nothing is kept where a map requires grad (autograd needs the graph of each render) or
+        for a value that ``build`` returns as None; the latest :data:`PREPARED_KEPT` values are kept."""
+        maps = [getattr(self, n) for n in names]
+        if any(t.requires_grad for t in maps):
+            return build()
+        versions = tuple(t._version for t in maps)
+        hit = self._prepared.get(key)
+        if hit is not None and hit[0] == versions:
+            self._prepared.move_to_end(key)
+            return hit[1]
+        value = build()
+        if value is not None:
+            self._prepared[key] = (versions, value)
+            while len(self._prepared) > PREPARED_KEPT:
+                self._prepared.popitem(last=False)
+        return value
 
     def tangent_normals(self) -> torch.Tensor:
         """Decoded tangent normals ``(M, 3, Hn, Wn)``, unit length, OpenGL convention."""

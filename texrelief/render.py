@@ -179,13 +179,20 @@ def _flush_denormals():
             torch.set_flush_denormal(False)
 
 
+#: lattice vertices up to which a material keeps its heightfield for the next render (a
+#: 1000 x 1000 grid's is 4 MB, a 10000 x 10000 one's 400 MB: made again each render)
+HEIGHTFIELD_KEPT = 1 << 21
+
+
 class _Prepared:
     """Per-render state shared by every chunk: padded maps, heightfield, vertex normals."""
 
     def __init__(self, scene: Scene, device, dtype):
-        mat = scene.material.to(device=device, dtype=dtype)
+        mat = scene.material.to(device=device, dtype=dtype)  # (the material itself where it is there already)
         self.flip_green = mat.flip_green
-        self.height = prepare(mat.height)
+        # the padded maps and the heightfield are kept by the material for its next render (see
+        # Material._cached): a render of one view of the default scene is ~10% faster for it
+        self.height = mat._cached(("height",), ("height",), lambda: prepare(mat.height))
         # maps fetched together at uv' are packed into one texture when their sizes agree
         names = ["albedo"] + (["normal"] if scene.normal == "map" else []) + (["ao"] if scene.ao else [])
         groups = []  # ([maps], [(name, first channel, channels)])
@@ -198,14 +205,21 @@ class _Prepared:
                     break
             else:
                 groups.append(([t], [(name, 0, t.shape[1])]))
-        if scene.filtering == "bilinear":  # packed straight into the padded texture
-            self.groups = [(prepare_packed(maps, aligned_channels(sum(t.shape[1] for t in maps))), layout)
-                           for maps, layout in groups]
-        else:  # a mip chain per packed group, built once per render
-            self.groups = [(build_mips(torch.cat(maps, 1)), layout) for maps, layout in groups]
+        def packed():
+            if scene.filtering == "bilinear":  # packed straight into the padded texture
+                return [(prepare_packed(maps, aligned_channels(sum(t.shape[1] for t in maps))), layout)
+                        for maps, layout in groups]
+            return [(build_mips(torch.cat(maps, 1)), layout) for maps, layout in groups]  # a mip chain per group
+        self.groups = mat._cached(("maps", scene.filtering, tuple(names)), names, packed)
         displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given
-        self.hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype)
-        self.vnormals = vertex_normals(self.hf) if (displaced and scene.normal == "geometry") else None
+        geometry = displaced and scene.normal == "geometry"
+
+        def heightfield():
+            hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype)
+            return hf, (vertex_normals(hf) if geometry else None)
+        hf_key = ("heightfield", scene.grid, displaced, geometry, float(scene.height_scale)) \
+            if not isinstance(scene.height_scale, torch.Tensor) and (scene.grid + 1) ** 2 <= HEIGHTFIELD_KEPT else None
+        self.hf, self.vnormals = heightfield() if hf_key is None else mat._cached(hf_key, ("height",), heightfield)
 
     def heightfield(self, sl: slice) -> Heightfield:
         """The heightfield of the views ``sl`` (itself where one is shared by every view)."""
