@@ -24,6 +24,8 @@ DEVICE = torch.device(os.environ.get("TEXRELIEF_BENCH_DEVICE", "cpu"))
 # thresholds make a run pay page faults or not by the luck of its history (see texrelief.allocator)
 ALLOCATOR_TUNED = tune_allocator_unless_disabled()
 THREADS = [int(t) for t in os.environ.get("TEXRELIEF_BENCH_THREADS", "1,2").split(",") if t]
+#: the compile= variants the benchmarks run (``TEXRELIEF_BENCH_COMPILE=1``: eager and compiled)
+COMPILE = [False, True] if os.environ.get("TEXRELIEF_BENCH_COMPILE") == "1" else [False]
 
 
 def commit() -> str:

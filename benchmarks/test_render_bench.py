@@ -6,14 +6,10 @@ warmed up once; views/s is in ``extra_info``. Ratios that a target is stated in
 (POM vs no parallax, one batched call vs one call per view) are benchmarks of
 their own in the same run, so compare their medians.
 """
-import os
-
 import pytest
 
-from conftest import DEVICE, run_views
+from conftest import COMPILE, DEVICE, run_views
 from texrelief import Cameras, Material, Parallax, Scene, Shadows, render
-
-COMPILE = [False, True] if os.environ.get("TEXRELIEF_BENCH_COMPILE") == "1" else [False]
 
 
 @pytest.fixture(scope="module")

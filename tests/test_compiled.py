@@ -33,6 +33,64 @@ def test_compiled_render_matches_eager():
     _assert_no_float_inputs_built_per_call()
 
 
+# (the next two reuse the graphs the test above compiled: placed before the test that resets Dynamo)
+def test_a_scene_s_numbers_change_the_compiled_render_as_the_eager_one_and_compile_nothing():
+    """Every number of a scene (Phong constants, lights, height scale, shadow softness, background)
+    changed after the first compiled render: the image is the eager one's, and nothing is compiled
+    again. Python floats nested in an argument are constants of Dynamo's graph: the lights' list
+    recompiled the shading for every new light (~2.5 s; a dataset whose samples each have their own
+    light recompiled every sample), and the shininess was baked in with no guard at all (another
+    one gave the first one's specular, up to 0.5 off)."""
+    from dataclasses import replace
+
+    from torch._dynamo.utils import counters
+
+    from texrelief import Light, Phong
+    cams = Cameras.orbit(3, elevation=35.0, distance=2.8, width=48, height=40)
+    stones = Material.preset("stones", size=64)
+    coarse = Scene(material=stones, grid=12)
+    marched = Scene(material=stones, grid=90, normal="geometry", parallax=Parallax(mode="occlusion", layers=8),
+                    shadows=Shadows(enabled=True))
+    changes = [dict(phong=Phong(ka=0.1, kd=0.7, ks=0.4, shininess=32.0)), dict(phong=Phong(shininess=7.5)),
+               dict(phong=Phong(shininess=0.0)), dict(phong=Phong(ka=0.35, ks=0.9, shininess=90.0)),
+               dict(lights=(Light(position=(1.5, 2.5, 0.5), color=(1.0, 0.6, 0.4)),)),
+               dict(lights=(Light(position=(-0.7, 1.2, 0.9), color=(0.5, 0.5, 1.0)),)),
+               dict(height_scale=0.35), dict(height_scale=0.05), dict(background=(0.2, 0.4, 0.9))]
+    for base, more in ((coarse, []), (marched, [dict(shadows=Shadows(enabled=True, softness=0.4)),
+                                                dict(shadows=Shadows(enabled=True, softness=2.5))])):
+        render(base, cams, compile=True)
+        frames = counters["frames"]["ok"]
+        for change in changes + more:
+            scene = replace(base, **change)
+            comp, eager = render(scene, cams, compile=True), render(scene, cams)
+            assert torch.equal(comp.mask, eager.mask), change
+            for f in ("rgb", "depth", "normal"):
+                assert torch.allclose(getattr(comp, f), getattr(eager, f), atol=1e-4), (change, f)
+        assert counters["frames"]["ok"] == frames, "compiled again for a new number"
+
+
+def test_compiled_samples_are_the_eager_ones_and_generate_takes_compile(tmp_path):
+    """render_samples / the datasets / generate with compile=True (`texrelief generate --compile`):
+    the samples of the eager path, to rounding; each with its own light, none compiles again."""
+    from torch._dynamo.utils import counters
+
+    from texrelief.data import RenderDataset, render_samples, spec_from_dict
+    from texrelief.generate import generate
+    spec = spec_from_dict({"grid": 12, "image": {"width": 48, "height": 40}})
+    eager = render_samples(spec, range(4))
+    comp = render_samples(spec, range(2), compile=True)
+    frames = counters["frames"]["ok"]
+    comp += RenderDataset(spec, length=4, compile=True).__getitems__([2, 3])
+    assert counters["frames"]["ok"] == frames  # new lights, cameras, materials: nothing compiled again
+    assert len({tuple(s["light_position"].tolist()) for s in eager}) == 4
+    for e, c in zip(eager, comp):
+        assert c["key"] == e["key"] and torch.equal(c["mask"], e["mask"])
+        for f in ("rgb", "depth", "normal", "uv"):
+            assert torch.allclose(c[f], e[f], atol=1e-4), f
+    r = generate(spec, tmp_path / "ds", count=3, shard_size=2, progress=False, log=lambda m: None, compile=True)
+    assert r["rendered"] == 3 and r["manifest"] is not None
+
+
 def _assert_no_float_inputs_built_per_call():
     """Dynamo makes each Python float a compiled function reads from a global, a default argument
     or an argument a tensor input, built again at every call (``torch._as_tensor_fullprec`` in the

@@ -53,6 +53,11 @@ def graph_scalars(values: tuple, dtype, device) -> tuple:
     return tuple(torch.tensor(float(v), dtype=dtype, device=device) for v in values)
 
 
+def enabled() -> bool:
+    """Whether the :func:`maybe_compiled` functions run compiled (inside :func:`compiling`)."""
+    return _state["enabled"]
+
+
 def compiled_on_cpu(device) -> bool:
     """Whether the compiled functions run (inside :func:`compiling`) and on a CPU ``device``."""
     return _state["enabled"] and torch.device(device).type == "cpu"

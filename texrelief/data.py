@@ -154,12 +154,14 @@ def make_cameras(params: Sequence[SampleParams], device=None, dtype=torch.float3
                              params[0].width, params[0].height, device=device, dtype=dtype)
 
 
-def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: int | None = None) -> list:
+def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: int | None = None,
+                   compile: bool = False) -> list:
     """Render samples ``indices`` -> a list of sample dicts (the module docstring), in order.
 
     Consecutive samples that share a scene (material, modes, size, height scale and light) are
     rendered in one :func:`render` call of ``batch_size`` views at once (default: 1 on the CPU,
-    where it is the fastest per view, and render's own default elsewhere).
+    where it is the fastest per view, and render's own default elsewhere); ``compile`` is
+    render's (the samples then agree with eager ones to ~1e-4, not bit for bit).
 
     Example:
         >>> spec = spec_from_dict({"grid": 4, "image": {"width": 16, "height": 12}})
@@ -179,7 +181,7 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
         group = params[i:j]
         scene = make_scene(spec, group[0], device)
         cams = make_cameras(group, device)
-        res = render(scene, cams, batch_size=batch_size, outputs=SAMPLE_OUTPUTS)
+        res = render(scene, cams, batch_size=batch_size, outputs=SAMPLE_OUTPUTS, compile=compile)
         ks, es = cams.intrinsics(), cams.extrinsics()
         for b, p in enumerate(group):
             out.append(_sample(spec, p, scene, cams[b], res, b, ks[b], es[b]))
@@ -231,6 +233,8 @@ class RenderDataset(torch.utils.data.Dataset):
         start: index of the first sample.
         device: render device (keep ``cpu`` with worker processes).
         batch_size: views per :func:`render` call (see :func:`render_samples`).
+        compile: render through ``torch.compile`` (each worker process compiles on its first
+            samples; Inductor's disk cache makes the later ones quicker).
 
     Example:
         >>> ds = RenderDataset({"grid": 4, "image": {"width": 16, "height": 16}}, length=3)
@@ -238,12 +242,14 @@ class RenderDataset(torch.utils.data.Dataset):
         (3, '000000002', torch.Size([16, 16]))
     """
 
-    def __init__(self, spec=None, length: int = 1000, start: int = 0, device="cpu", batch_size: int | None = None):
+    def __init__(self, spec=None, length: int = 1000, start: int = 0, device="cpu", batch_size: int | None = None,
+                 compile: bool = False):
         self.spec = as_spec(spec)
         self.length = check_int(length, "RenderDataset(): length", lo=0)
         self.start = check_int(start, "RenderDataset(): start", lo=0)
         self.device = usable_device(device, "RenderDataset()")
         self.batch_size = _batch_size(batch_size, "RenderDataset()")
+        self.compile = bool(compile)
 
     def __len__(self) -> int:
         return self.length
@@ -262,10 +268,11 @@ class RenderDataset(torch.utils.data.Dataset):
         return self.start + i
 
     def __getitem__(self, i) -> dict:
-        return render_samples(self.spec, [self._index(i)], self.device, self.batch_size)[0]
+        return render_samples(self.spec, [self._index(i)], self.device, self.batch_size, self.compile)[0]
 
     def __getitems__(self, indices) -> list:
-        return render_samples(self.spec, [self._index(i) for i in indices], self.device, self.batch_size)
+        return render_samples(self.spec, [self._index(i) for i in indices], self.device, self.batch_size,
+                              self.compile)
 
 
 class RenderIterableDataset(torch.utils.data.IterableDataset):
@@ -283,7 +290,7 @@ class RenderIterableDataset(torch.utils.data.IterableDataset):
     """
 
     def __init__(self, spec=None, count: int | None = None, start: int = 0, device="cpu", chunk: int = 1,
-                 rank: int = 0, world_size: int = 1, batch_size: int | None = None):
+                 rank: int = 0, world_size: int = 1, batch_size: int | None = None, compile: bool = False):
         self.spec = as_spec(spec)
         self.count = None if count is None else check_int(count, "RenderIterableDataset(): count", lo=0)
         self.start = check_int(start, "RenderIterableDataset(): start", lo=0)
@@ -292,6 +299,7 @@ class RenderIterableDataset(torch.utils.data.IterableDataset):
         self.rank = check_int(rank, "RenderIterableDataset(): rank", lo=0, hi=self.world_size - 1)
         self.device = usable_device(device, "RenderIterableDataset()")
         self.batch_size = _batch_size(batch_size, "RenderIterableDataset()")
+        self.compile = bool(compile)
 
     def __len__(self) -> int:
         if self.count is None:
@@ -312,7 +320,7 @@ class RenderIterableDataset(torch.utils.data.IterableDataset):
                 return
             hi = lo + self.chunk if self.count is None else min(lo + self.chunk, self.count)
             yield from render_samples(self.spec, range(self.start + lo, self.start + hi), self.device,
-                                      self.batch_size)
+                                      self.batch_size, self.compile)
             k += nw
 
 

@@ -103,7 +103,7 @@ class Layout:
 
 def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_index: int = 0, num_shards: int = 1,
              device="cpu", batch_size: int | None = None, compress: bool = True, progress: bool = True,
-             log=None) -> dict:
+             log=None, compile: bool = False) -> dict:
     """Render this process's shards of a dataset into ``out`` (see the module docstring).
 
     Args:
@@ -117,6 +117,10 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
         compress: deflate the ``.npz`` members (about 2x smaller, slower).
         progress: show a tqdm bar (samples/s, time left) on stderr.
         log: callable for one-line messages (default: print to stderr).
+        compile: render through ``torch.compile`` (``render(..., compile=True)``): the first shard
+            pays the compilation (tens of seconds; Inductor's disk cache shortens later runs), then
+            samples render ~1.5x faster on a CPU. The samples agree with eager ones to ~1e-4, not
+            bit for bit (an 8-bit pixel now and then one level apart).
 
     Returns:
         ``{"rendered": samples rendered now, "kept": shards kept, "shards": this process's shards,
@@ -165,7 +169,7 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
     t0 = time.perf_counter()
     try:
         for s in todo:
-            _write_shard(out, lay, s, run, spec, device, batch_size, compress, bar.update)
+            _write_shard(out, lay, s, run, spec, device, batch_size, compress, bar.update, compile)
     finally:
         bar.close()
     dt = time.perf_counter() - t0
@@ -328,7 +332,8 @@ def _fsync_dir(path) -> None:
         os.close(fd)
 
 
-def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, compress, advance) -> None:
+def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, compress, advance,
+                 compile: bool = False) -> None:
     """Render shard ``s`` into a temporary file; sidecar, then rename: the tar appears only when complete."""
     import webdataset as wds
     final, side_path = os.path.join(out, shard_name(s)), os.path.join(out, sidecar_name(s))
@@ -345,7 +350,7 @@ def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, c
                 try:
                     for c0 in range(r.start, r.stop, RENDER_CHUNK):
                         for smp in render_samples(spec, range(c0, min(c0 + RENDER_CHUNK, r.stop)), device,
-                                                  batch_size):
+                                                  batch_size, compile):
                             pending.append(pool.submit(encode_sample, smp, compress))
                         while len(pending) > (RENDER_CHUNK if c0 + RENDER_CHUNK < r.stop else 0):
                             tw.write(pending.popleft().result())
@@ -431,6 +436,9 @@ def add_cli(sub) -> None:
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="CPU threads for torch (default: all cores but one, which encodes the PNG and npz members; "
                         "on many cores, several processes with --num-shards beat one with many threads)")
+    p.add_argument("--compile", action="store_true",
+                   help="render through torch.compile: the first shard pays tens of seconds of compilation, then "
+                        "samples render ~1.5x faster on a CPU (equal to eager ones to ~1e-4, not bit for bit)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_generate)
 
@@ -471,7 +479,7 @@ def _generate(args) -> int:
     _STOP["signal"] = None
     try:
         generate(spec, args.out, args.count, args.shard_size, rank, world, device, args.batch,
-                 compress=not args.uncompressed, progress=not args.quiet)
+                 compress=not args.uncompressed, progress=not args.quiet, compile=args.compile)
     except OSError as e:
         where = f" ({e.filename})" if e.filename else ""
         print(f"texrelief generate: error: {e.strerror or e}{where}; the complete shards in {args.out} are kept, "

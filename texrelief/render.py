@@ -502,13 +502,23 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     ao = maps.get("ao")
     ph = scene.phong
     lights = [lt.as_shading() for lt in scene.lights]
+    if _compile.enabled():
+        # compiled, a light's numbers go in as tensors: as Python floats in a list Dynamo would make
+        # them constants of the graph and compile it again for every new light (a dataset whose
+        # samples each have their own light recompiled every sample, 2.5 s, until its limit)
+        lights = [(k, torch.tensor(v, dtype=uv.dtype, device=uv.device), torch.tensor(c, dtype=uv.dtype,
+                                                                                      device=uv.device))
+                  for k, v, c in lights]
     vis = None
     if scene.shadows.enabled:  # the relief's shadow on itself, one visibility per light
         h_at = scene.height_scale * height(uv)[:, 0]
         vis = [shadow_factor(uv, h_at, tangent_light(k, v, surf.position), height, scene.height_scale,
                              scene.shadows.layers, scene.shadows.softness)[:, None] for k, v, _ in lights]
+    # compiled, the Phong constants go in as 0-d tensors: the shininess as a Python float was taken as a
+    # constant of the graph without a guard, and a later render with another one got the first one's image
+    ka, kd, ks, shininess = _compile.graph_scalars((ph.ka, ph.kd, ph.ks, ph.shininess), uv.dtype, uv.device)
     rgb, n = shade_pixels(scene.normal, surf.normal, maps.get("normal"), prep.flip_green, surf.position, albedo,
-                          eye, lights, ph.ka, ph.kd, ph.ks, ph.shininess, ao=ao, model=ph.model, visibility=vis)[:2]
+                          eye, lights, ka, kd, ks, shininess, ao=ao, model=ph.model, visibility=vis)[:2]
     if ao is None:
         ao = torch.ones_like(albedo[:, :1])
     return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}

@@ -4,6 +4,8 @@ Channels-last tensors throughout: points and normals ``(B, H, W, 3)``.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ._compile import maybe_compiled
@@ -70,6 +72,9 @@ def decode_normal(rgb: torch.Tensor, flip_green: bool = False) -> torch.Tensor:
     return normalize3(n)
 
 
+_LOG_TINY_POWER = math.log(1e-12)
+
+
 def _power(x: torch.Tensor, e) -> torch.Tensor:
     """``x ** e`` for x in [0, 1], without the denormal slow path of ``pow``.
 
@@ -77,8 +82,15 @@ def _power(x: torch.Tensor, e) -> torch.Tensor:
     so ``pow`` never produces denormals (5-25x slower on CPUs); the error is
     below 1e-12. ``e = 0`` gives 1 (SCENE.md: a shininess of 0 gives I_s = K_s).
     """
-    if isinstance(e, torch.Tensor):
-        return torch.pow(x, e)
+    if torch.compiler.is_compiling() and not isinstance(e, torch.Tensor):
+        # a Python float of a compiled call: its threshold, computed in Python, became a constant of the
+        # graph with no guard on e (a later call with another shininess got the first one's specular)
+        e = torch.as_tensor(e, dtype=x.dtype, device=x.device)
+    if isinstance(e, torch.Tensor):  # (compiled: a 0-d tensor, see texrelief.render.shade) the same, as tensors
+        thresh = torch.where(e > 0, torch.exp(_LOG_TINY_POWER / torch.where(e > 0, e, torch.ones_like(e))),
+                             torch.zeros_like(e))
+        y = torch.pow(x.clamp(min=thresh), e)
+        return torch.where(x < thresh, torch.zeros_like(y), y)
     e = float(e)
     if e == 0:
         return torch.ones_like(x)
