@@ -512,6 +512,27 @@ def test_what_a_material_keeps_is_bounded_and_nothing_is_kept_for_gradients(monk
     assert [k[0] for k in gm._prepared] == ["maps"] and h.grad is not None and bool(h.grad.abs().sum() > 0)
 
 
+def test_a_material_made_in_inference_mode_renders_in_and_out_of_it():
+    """Inference tensors keep no version counter: nothing is kept for them (reading one failed)."""
+    cams = Cameras.orbit(1, width=16, height=12)
+    want = render(Scene(material=Material.preset("stones", size=16), grid=6), cams)
+    with torch.inference_mode():
+        mat = Material.preset("stones", size=16)
+        inside = render(Scene(material=mat, grid=6), cams)
+    outside = render(Scene(material=mat, grid=6), cams)
+    assert torch.equal(inside.rgb, want.rgb) and torch.equal(outside.rgb, want.rgb) and len(mat._prepared) == 0
+    # a material of ordinary tensors rendered in inference mode keeps nothing from it: a later render
+    # with gradients (here through the camera) would otherwise save inference tensors for backward
+    plain = Material.preset("stones", size=16)
+    with torch.inference_mode():
+        render(Scene(material=plain, grid=6), cams)
+    assert len(plain._prepared) == 0
+    eye = cams.eye.clone().requires_grad_(True)
+    grad_cams = Cameras(eye, cams.target, cams.up, cams.fov_y, cams.width, cams.height)
+    render(Scene(material=plain, grid=6), grad_cams).rgb.sum().backward()
+    assert eye.grad is not None and torch.isfinite(eye.grad).all()
+
+
 def test_material_to_is_the_material_itself_where_nothing_changes():
     mat = Material.preset("stones", size=16)
     assert mat.to() is mat and mat.to(device="cpu", dtype=torch.float32) is mat

@@ -127,9 +127,11 @@ class Material:
         unchanged: an in-place change through torch bumps a tensor's version, and the next call
         builds again (a write behind torch's back, through a numpy view of a map, is not seen).
         Nothing is kept where a map requires grad (autograd needs the graph of each render) or
-        for a value that ``build`` returns as None; the latest :data:`PREPARED_KEPT` values are kept."""
+        was made under ``torch.inference_mode`` (such tensors keep no version), nothing is
+        stored while inference mode is on (its tensors could not take part in a later render's
+        autograd), and nothing for a value that ``build`` returns as None; the latest :data:`PREPARED_KEPT` values are kept."""
         maps = [getattr(self, n) for n in names]
-        if any(t.requires_grad for t in maps):
+        if any(t.requires_grad or t.is_inference() for t in maps):  # (inference tensors have no version)
             return build()
         versions = tuple(t._version for t in maps)
         hit = self._prepared.get(key)
@@ -137,7 +139,8 @@ class Material:
             self._prepared.move_to_end(key)
             return hit[1]
         value = build()
-        if value is not None:
+        # (made under inference_mode, its tensors could not be saved for a later render's backward)
+        if value is not None and not torch.is_inference_mode_enabled():
             self._prepared[key] = (versions, value)
             while len(self._prepared) > PREPARED_KEPT:
                 self._prepared.popitem(last=False)
