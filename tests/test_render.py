@@ -546,3 +546,27 @@ def test_material_to_is_the_material_itself_where_nothing_changes():
     for other in (pickle.loads(pickle.dumps(mat)), copy.copy(mat), copy.deepcopy(mat)):
         assert len(other._prepared) == 0 and other._prepared is not mat._prepared
         assert torch.equal(other.albedo, mat.albedo) and other.given == mat.given and other.name == mat.name
+
+
+def test_threads_rendering_one_material_share_what_it_keeps():
+    """Four threads render one material at six grid sizes (more than it keeps: entries come and go
+    while the others read): no error, and each image is the one a lone render gives."""
+    import threading
+    mat = Material.preset("stones", size=32)
+    cams = Cameras.orbit(1, width=32, height=24)
+    want = {g: render(Scene(material=_fresh(mat), grid=g), cams).rgb for g in range(6, 12)}
+    errors = []
+
+    def work(k):
+        try:
+            for i in range(12):
+                g = 6 + (i + k) % 6
+                assert torch.equal(render(Scene(material=mat, grid=g), cams).rgb, want[g]), g
+        except Exception as e:  # (reported below: an exception in a thread does not fail the test)
+            errors.append(repr(e))
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -31,6 +32,7 @@ MAP_NAMES = ("albedo", "height", "normal", "ao")
 #: values a material keeps of what renders prepared from it (see :meth:`Material._cached`): its
 #: padded height map, its packed textures (for up to two filterings or sets of maps) and a heightfield
 PREPARED_KEPT = 4
+_PREPARED_LOCK = threading.Lock()
 MAP_CHANNELS = {"albedo": 3, "height": 1, "normal": 3, "ao": 1}
 #: Neutral value of each map (SCENE.md): as stored in the file, in [0, 1].
 NEUTRAL = {"albedo": (1.0, 1.0, 1.0), "height": (0.0,), "normal": (0.5, 0.5, 1.0), "ao": (1.0,)}
@@ -134,16 +136,18 @@ class Material:
         if any(t.requires_grad or t.is_inference() for t in maps):  # (inference tensors have no version)
             return build()
         versions = tuple(t._version for t in maps)
-        hit = self._prepared.get(key)
-        if hit is not None and hit[0] == versions:
-            self._prepared.move_to_end(key)
-            return hit[1]
+        with _PREPARED_LOCK:  # (renders of one material in several threads)
+            hit = self._prepared.get(key)
+            if hit is not None and hit[0] == versions:
+                self._prepared.move_to_end(key)
+                return hit[1]
         value = build()
         # (made under inference_mode, its tensors could not be saved for a later render's backward)
         if value is not None and not torch.is_inference_mode_enabled():
-            self._prepared[key] = (versions, value)
-            while len(self._prepared) > PREPARED_KEPT:
-                self._prepared.popitem(last=False)
+            with _PREPARED_LOCK:
+                self._prepared[key] = (versions, value)
+                while len(self._prepared) > PREPARED_KEPT:
+                    self._prepared.popitem(last=False)
         return value
 
     def tangent_normals(self) -> torch.Tensor:
