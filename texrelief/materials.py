@@ -131,7 +131,8 @@ class Material:
         Nothing is kept where a map requires grad (autograd needs the graph of each render) or
         was made under ``torch.inference_mode`` (such tensors keep no version), nothing is
         stored while inference mode is on (its tensors could not take part in a later render's
-        autograd), and nothing for a value that ``build`` returns as None; the latest :data:`PREPARED_KEPT` values are kept."""
+        autograd), and nothing for a value that ``build`` returns as None. The latest
+        :data:`PREPARED_KEPT` values are kept."""
         maps = [getattr(self, n) for n in names]
         if any(t.requires_grad or t.is_inference() for t in maps):  # (inference tensors have no version)
             return build()
@@ -223,6 +224,10 @@ class Material:
         return preset(name, size=size, device=device, dtype=dtype)
 
 
+#: integer dtypes of decoded images and the value of their white (torch.uint16: torch >= 2.3)
+_IMAGE_SCALES = {torch.uint8: 255.0, **({torch.uint16: 65535.0} if hasattr(torch, "uint16") else {})}
+
+
 def _map_values(t, name: str) -> torch.Tensor:
     """A map given as a tensor or array, as floats: uint8 / uint16 scaled to [0, 1] like
     :func:`read_image` (in float32), floats unchanged; anything else refused naming the map."""
@@ -233,7 +238,7 @@ def _map_values(t, name: str) -> torch.Tensor:
         t = torch.as_tensor(t)
     except (TypeError, ValueError, RuntimeError) as e:
         raise TexreliefError(f"Material.{name}: expected a tensor or array, got {type(t).__name__} ({e})") from None
-    scale = {torch.uint8: 255.0, getattr(torch, "uint16", torch.uint8): 65535.0}.get(t.dtype)
+    scale = _IMAGE_SCALES.get(t.dtype)
     if scale is not None:
         return t.to(torch.float32) / scale
     if not t.dtype.is_floating_point:
