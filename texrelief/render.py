@@ -514,8 +514,8 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
         h_at = scene.height_scale * height(uv)[:, 0]
         vis = [shadow_factor(uv, h_at, tangent_light(k, v, surf.position), height, scene.height_scale,
                              scene.shadows.layers, scene.shadows.softness)[:, None] for k, v, _ in lights]
-    # compiled, the Phong constants go in as 0-d tensors: the shininess as a Python float was taken as a
-    # constant of the graph without a guard, and a later render with another one got the first one's image
+    # compiled, the Phong constants go in as 0-d tensors: as Python floats, each new shininess compiled
+    # the shading again (its image right since shading._power's fix, but ~2.5 s a value)
     ka, kd, ks, shininess = _compile.graph_scalars((ph.ka, ph.kd, ph.ks, ph.shininess), uv.dtype, uv.device)
     rgb, n = shade_pixels(scene.normal, surf.normal, maps.get("normal"), prep.flip_green, surf.position, albedo,
                           eye, lights, ka, kd, ks, shininess, ao=ao, model=ph.model, visibility=vis)[:2]
