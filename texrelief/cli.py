@@ -108,15 +108,10 @@ def main(argv=None) -> int:
 
 
 def _device(name: str):
-    import torch
-    from ._checks import TexreliefError
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise TexreliefError(f"--device: unknown device {name!r}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise TexreliefError(f"--device: {name} requested but CUDA is not available")
-    return dev
+    """``--device``: what :func:`texrelief._checks.usable_device` accepts (torch parses it and can
+    allocate on it: CUDA present, the GPU index there)."""
+    from ._checks import usable_device
+    return usable_device(name, "--device")
 
 
 def parse_size(text: str, where: str = "--max-memory") -> int:
