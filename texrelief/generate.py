@@ -48,6 +48,7 @@ from dataclasses import dataclass, replace
 
 from ._checks import TexreliefError, check_int
 from .data import NPZ_ARRAYS, encode_sample, load_material, render_samples
+from .output import make_out_folder
 from .spec import Spec, default_spec, load_spec, spec_to_dict
 
 FORMAT = "texrelief-webdataset/1"
@@ -136,13 +137,7 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
     for m in spec.materials:  # load (and check) every material once, before anything is written
         load_material(m, device)
     out = os.path.abspath(os.fspath(out))
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise TexreliefError(f"--out {out}: exists and is not a folder")
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as e:  # nothing written yet: a bad --out, not a failure to resume from
-        raise TexreliefError(f"--out {out}: cannot create the folder {e.filename or out} ({e.strerror or e})") \
-            from None
+    make_out_folder(out, out)  # (nothing written yet: a bad --out is exit 2, not a failure to resume from)
     run = run_id(spec, lay.shard_size, compress)
     _check_folder(out, lay, run)
     man = _read_sidecar(os.path.join(out, MANIFEST))

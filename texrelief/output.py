@@ -65,21 +65,29 @@ def write_result(out_dir, result, stem: str = "rgb", npz: bool = True) -> list:
     return files
 
 
+def make_out_folder(folder: str, out_dir: str, flag: str = "--out") -> None:
+    """``os.makedirs(folder, exist_ok=True)`` for the output folder ``out_dir`` (the folder itself
+    or its parent), with :class:`~texrelief.TexreliefError`\ s naming ``flag`` and ``out_dir``:
+    where ``out_dir`` is a file, or a folder on the way cannot be created."""
+    from ._checks import TexreliefError
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise TexreliefError(f"{flag} {out_dir}: exists and is not a folder")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as e:
+        raise TexreliefError(f"{flag} {out_dir}: cannot create the folder {e.filename or folder} "
+                             f"({e.strerror or e})") from None
+
+
 def _temporary_beside(out_dir: str, flag: str = "--out") -> str:
     """A new temporary folder beside the absolute path ``out_dir`` (its parents created), or a
     :class:`~texrelief.TexreliefError` naming ``flag`` and ``out_dir`` and why it cannot be
     written there."""
     from ._checks import TexreliefError
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise TexreliefError(f"{flag} {out_dir}: exists and is not a folder")
+    parent = os.path.dirname(out_dir)
+    make_out_folder(parent, out_dir, flag)
     if os.path.isdir(out_dir) and not os.access(out_dir, os.W_OK):
         raise TexreliefError(f"{flag} {out_dir}: the folder is not writable")
-    parent = os.path.dirname(out_dir)
-    try:
-        os.makedirs(parent, exist_ok=True)
-    except OSError as e:
-        raise TexreliefError(f"{flag} {out_dir}: cannot create the folder {e.filename or parent} "
-                             f"({e.strerror or e})") from None
     try:
         return tempfile.mkdtemp(prefix=f".{os.path.basename(out_dir)}.tmp-", dir=parent)
     except OSError as e:
