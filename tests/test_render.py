@@ -331,7 +331,6 @@ def _drawn_groups(monkeypatch, ahead: int) -> list:
     """Force render() to draw ``ahead`` views' z-buffers at once (texrelief.render._raster_ahead,
     which groups by itself compiled on a CPU only) and record each group it draws: the list of
     ``(first view, views, chunks)``, filled as render() runs."""
-    import sys
     rm = sys.modules["texrelief.render"]
     groups = []
     draw = rm._rasterize_views
@@ -365,8 +364,6 @@ def test_z_buffers_drawn_ahead_only_where_max_memory_leaves_room(monkeypatch):
     with max_memory, render() draws ahead only where the budget also holds them
     (render._ahead_bytes), and the images are the same either way. The group is forced here
     (eager)."""
-    import sys
-
     from texrelief.render import estimate_memory, plan_batch
     rm = sys.modules["texrelief.render"]
     scene = Scene(material=Material.preset("stones", size=32), grid=16)
@@ -394,7 +391,6 @@ def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
     chunk is all the group would hold; else a multiple of the chunk, at most RASTER_AHEAD_PIXELS
     pixels."""
     import dataclasses
-    import sys
 
     from texrelief._compile import compiling
     rm = sys.modules["texrelief.render"]
