@@ -9,7 +9,8 @@ pixels), ``shade`` (parallax, map fetches, Phong), ``assemble`` (images); then `
 (chunked as render() chunks). The raster line is split into the lattice cull (``_quad_keep``, fine grids),
 the per-triangle classes (``_grid_classes`` / ``_classes_at``),
 the per-triangle set-up (with the number of triangles that reach it) and the dense candidate tests.
-Compiled, it ends with the number of calls of each compiled function in one render.
+Compiled, it ends with the number of calls of each compiled function in one render. The allocator is
+tuned as in the benchmarks (``TEXRELIEF_TUNE_ALLOCATOR=0``: glibc's malloc as it is).
 """
 import argparse
 import statistics
@@ -20,6 +21,7 @@ import torch
 from texrelief import Cameras, Material, Parallax, Scene, render
 from texrelief import raster as R
 from texrelief._compile import compiling
+from texrelief.allocator import tune_allocator_unless_disabled
 from texrelief.gbuffer import grid_surface
 from texrelief.render import _assemble, _Prepared, _flush_denormals, shade
 
@@ -44,6 +46,7 @@ def main():
     ap.add_argument("--compile", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    tune_allocator_unless_disabled()  # as the benchmarks do: freed buffers kept, no page faults counted in
     if args.parallax == "none":
         scene = Scene(material=Material.preset("stones"), grid=args.grid)
     else:

@@ -67,7 +67,7 @@ def write_result(out_dir, result, stem: str = "rgb", npz: bool = True) -> list:
 
 def make_out_folder(folder: str, out_dir: str, flag: str = "--out") -> None:
     """``os.makedirs(folder, exist_ok=True)`` for the output folder ``out_dir`` (the folder itself
-    or its parent), with :class:`~texrelief.TexreliefError`\ s naming ``flag`` and ``out_dir``:
+    or its parent), with a :class:`~texrelief.TexreliefError` naming ``flag`` and ``out_dir``
     where ``out_dir`` is a file, or a folder on the way cannot be created."""
     from ._checks import TexreliefError
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
