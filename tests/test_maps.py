@@ -251,3 +251,29 @@ def test_ao_gradcheck():
     height = torch.rand(1, 1, 5, 6, dtype=torch.float64, requires_grad=True,
                         generator=torch.Generator().manual_seed(4))
     assert torch.autograd.gradcheck(lambda h: ao_from_height(h, 0.5, directions=3, radius=0.7, steps=2), (height,))
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=str)
+def test_half_precision_maps_are_the_exact_maps_rounded_once(dtype):
+    """A float16 / bfloat16 height map gives maps of its dtype (no error on any torch: some
+    releases have no CPU replication pad, kornia's filter border, for them) that are the maps
+    of the same heights computed exactly, rounded once to the dtype: the derived normals
+    within the analytic central-difference normal's float32 error plus one rounding, the AO
+    the slow reference's plus one rounding."""
+    hh, ww, scale, k = 32, 24, 0.3, 1
+    u, _ = texel_uv(hh, ww)
+    height = (0.5 + 0.4 * torch.sin(2 * math.pi * k * u))[None, None].to(dtype)
+    got = normal_from_height(height, scale)
+    assert got.dtype == dtype
+    hu = height.double()[0, 0]  # the heights the map holds, its dtype's rounding of the sine
+    # central differences of those heights, wrapped (a map varying in u alone: Sobel's rows agree)
+    slope = (torch.roll(hu, -1, 1) - torch.roll(hu, 1, 1)) * ww / 2
+    want = (analytic_normal(slope, torch.zeros_like(slope), scale) + 1) / 2
+    eps = torch.finfo(dtype).eps  # one rounding of values in [0.5, 1) is at most eps / 2 ... of [0, 1) eps
+    assert (got[0].double() - want).abs().max() <= eps + 1e-6
+    g = torch.Generator().manual_seed(5)
+    small = torch.rand(1, 1, 7, 6, generator=g).to(dtype)
+    ao = ao_from_height(small, 0.5, directions=3, radius=0.4, steps=2)
+    assert ao.dtype == dtype
+    want_ao = reference_ao(small.double()[0, 0], 0.5, 3, 0.4, 2)
+    assert (ao[0, 0].double() - want_ao).abs().max() <= eps + 1e-6

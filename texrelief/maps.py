@@ -34,6 +34,14 @@ def _check_height(height, where: str) -> torch.Tensor:
     return height
 
 
+def _working(height: torch.Tensor) -> torch.Tensor:
+    """The height map in the precision the derived maps are computed in: float16 and bfloat16
+    in float32 (their result cast back): half-precision Sobel sums and horizon slopes lose
+    digits, and some torch releases (2.5 among them) have no CPU replication pad, kornia's filter
+    border, for them."""
+    return height.float() if height.dtype in (torch.float16, torch.bfloat16) else height
+
+
 def _wrap_pad(x: torch.Tensor, py: int, px: int) -> torch.Tensor:
     """Pad ``(M, C, H, W)`` by ``py`` rows and ``px`` columns on each side with wrap
     (repeat), for any pad size, even one larger than the map."""
@@ -73,7 +81,8 @@ def normal_from_height(height: torch.Tensor, height_scale: float = 0.2,
         >>> normal_from_height(torch.rand(2, 1, 16, 8)).shape
         torch.Size([2, 3, 16, 8])
     """
-    height = _check_height(height, "normal_from_height()")
+    given = _check_height(height, "normal_from_height()")
+    height = _working(given)
     s = check_finite_number(height_scale, "normal_from_height(): height_scale")
     h, w = height.shape[-2:]
     grad = spatial_gradient(_wrap_pad(height, 1, 1), mode="sobel", order=1, normalized=True)
@@ -84,7 +93,7 @@ def normal_from_height(height: torch.Tensor, height_scale: float = 0.2,
     green = k * dh_dv if flip_green else -k * dh_dv
     n = torch.cat([-k * dh_du, green, torch.ones_like(dh_du)], dim=1)
     n = F.normalize(n, dim=1, eps=1e-12)
-    return (n + 1) * 0.5
+    return ((n + 1) * 0.5).to(given.dtype)
 
 
 def ao_from_height(height: torch.Tensor, height_scale: float = 0.2, directions: int = 8,
@@ -117,7 +126,8 @@ def ao_from_height(height: torch.Tensor, height_scale: float = 0.2, directions: 
         >>> ao_from_height(torch.rand(1, 1, 32, 32)).shape
         torch.Size([1, 1, 32, 32])
     """
-    height = _check_height(height, "ao_from_height()")
+    given = _check_height(height, "ao_from_height()")
+    height = _working(given)
     s = check_finite_number(height_scale, "ao_from_height(): height_scale")
     nd = check_int(directions, "ao_from_height(): directions", lo=1)
     ns = check_int(steps, "ao_from_height(): steps", lo=1)
@@ -144,7 +154,7 @@ def ao_from_height(height: torch.Tensor, height_scale: float = 0.2, directions: 
             best = torch.maximum(best, (sample - world) * (1.0 / r))   # tan of the elevation
         # sin(atan(t)) = t / sqrt(1 + t^2)
         occlusion = occlusion + best * torch.rsqrt(best * best + 1)
-    return (1 - occlusion / nd).clamp(0, 1)
+    return (1 - occlusion / nd).clamp(0, 1).to(given.dtype)
 
 
 def _bilinear_shift(padded: torch.Tensor, py: int, px: int, h: int, w: int,

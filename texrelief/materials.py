@@ -224,8 +224,8 @@ class Material:
         return preset(name, size=size, device=device, dtype=dtype)
 
 
-#: integer dtypes of decoded images and the value of their white (torch.uint16: torch >= 2.3)
-_IMAGE_SCALES = {torch.uint8: 255.0, **({torch.uint16: 65535.0} if hasattr(torch, "uint16") else {})}
+#: integer dtypes of decoded images and the value of their white
+_IMAGE_SCALES = {torch.uint8: 255.0, torch.uint16: 65535.0}
 
 
 def _map_values(t, name: str) -> torch.Tensor:
