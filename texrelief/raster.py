@@ -195,9 +195,11 @@ _LEVEL_OF = [0] + [sum(e > lv for lv in _LEVELS) for e in range(1, 18)]
 #: candidates per triangle of each dense class
 _CLASS_AREA = [_LEVELS[c // len(_LEVELS)] * _LEVELS[c % len(_LEVELS)] for c in range(_LARGE)]
 #: a dense class with fewer candidates than this in a block is drawn with another class (see
-#: :func:`_merge_rare`): a dense call costs ~130 us of per-op overhead eager, ~60 us compiled, about
-#: the cost of testing 4k candidates
-MIN_DENSE_CANDIDATES = 1 << 12
+#: :func:`_merge_rare`): a dense call costs ~130-300 us of per-op overhead eager, ~60 us compiled.
+#: Against 2**12, on the AMD machine (`compare_commits.py`, one thread): one view of the default
+#: scene per call x0.906 eager / x0.944 compiled, 16 views x1.01 / x0.99, the 1000x1000 grid x0.99;
+#: 2**14 was 5-6% slower again on one view
+MIN_DENSE_CANDIDATES = 1 << 13
 
 # rows of the per-triangle record: edge functions e0, e1, e2 and their sum S, each
 # a * x + (b * y + c) in NDC (sign-normalised: covered <=> every e_k > thr_k and S > 0), then
