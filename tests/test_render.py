@@ -241,13 +241,23 @@ def test_discard_removes_exactly_the_pixels_leaving_the_texture(mode, device):
     g = torch.Generator().manual_seed(7)
     mat = Material.from_tensors(height=torch.rand(1, 12, 12, generator=g, dtype=torch.float64), dtype=torch.float64)
     cams = Cameras.look_at((0.3, 0.6, 2.4), (0, 0, 0), fov_y=55, width=48, height=36, dtype=torch.float64)
-    keep = render(Scene(material=mat, grid=4, parallax=Parallax(mode=mode, discard=False)), cams)
-    disc = render(Scene(material=mat, grid=4, parallax=Parallax(mode=mode, discard=True)), cams)
+    bg = (0.2, 0.4, 0.6)
+    keep = render(Scene(material=mat, grid=4, parallax=Parallax(mode=mode, discard=False), background=bg), cams)
+    disc = render(Scene(material=mat, grid=4, parallax=Parallax(mode=mode, discard=True), background=bg), cams)
     inside = ((keep.uv >= 0) & (keep.uv <= 1)).all(1)
     assert (keep.mask & ~inside).sum() > 5  # some pixels do leave
     assert torch.equal(disc.mask, keep.mask & inside)
-    assert torch.equal(disc.rgb[disc.mask[:, None].expand(-1, 3, -1, -1)],
-                       keep.rgb[disc.mask[:, None].expand(-1, 3, -1, -1)])
+    # every buffer: the kept pixels as without discard, the discarded ones as never drawn
+    # (rgb the background, the others 0, as the pixels no triangle covers)
+    for f in ("rgb", "depth", "position", "normal", "uv", "albedo", "ao", "coverage"):
+        got, want = getattr(disc, f), getattr(keep, f)
+        m = disc.mask if got.dim() == 3 else disc.mask[:, None].expand_as(got)
+        assert torch.equal(got[m], want[m]), f
+        empty = torch.tensor(bg, dtype=got.dtype)[:, None, None].expand_as(got[0]) if f == "rgb" \
+            else torch.zeros_like(got[0])
+        for v in range(got.shape[0]):
+            gone = ~disc.mask[v] if got.dim() == 3 else (~disc.mask[v])[None].expand_as(got[v])
+            assert torch.equal(got[v][gone], empty[gone]), f
 
 
 def test_ao_darkens_only_the_ambient_term(device):

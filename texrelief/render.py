@@ -21,7 +21,7 @@ from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample
 from .raster import _quads_per_block, _triangles_per_block, fine_grid, rasterize_grid
 from .sampling import PaddedMap, PointSampler, aligned_channels, prepare, prepare_packed
 from .scene import Scene
-from .shading import shade_pixels, take_rows
+from .shading import shade_pixels
 from .shadows import shadow_factor, tangent_light
 
 #: most trilinear taps along a footprint with ``filtering: anisotropic`` (as a 8x anisotropic filter)
@@ -534,10 +534,12 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(
     vals = {"rgb": out["rgb"], "position": pos, "normal": out["normal"], "uv": out["uv"], "albedo": out["albedo"],
             "depth": depth[:, None], "ao": out["ao"]}
     vals = {k: v for k, v in vals.items() if k in fields}
+    gone = None  # the discarded pixels (parallax's discard): written, then given the background again
     if keep is not None:
-        kept = keep.nonzero()[:, 0]
-        index, view = index.index_select(0, kept), view.index_select(0, kept)
-        vals = {k: take_rows(v, kept) for k, v in vals.items()}
+        gone = (~keep).nonzero()[:, 0]
+        gone = (index.index_select(0, gone), view.index_select(0, gone)) if gone.numel() else None
+    # (every pixel scattered, then the few discarded ones overwritten: gathering the kept rows of
+    # every buffer first cost ~0.5 ms per view and did not share the work among threads)
     dev, dt = depth.device, depth.dtype
     hw = h * w
     dest = dest or {}
@@ -545,6 +547,7 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(
     # channels C -> flat position of channel 0 of each drawn pixel in a (B, C, H, W) image,
     # (v C) HW + p = index + (C - 1) HW v; channel k is the same positions in the image offset by k HW
     first_at = {1: index}
+    gone_at = {1: gone[0]} if gone is not None else {}
     for name, v in vals.items():
         img = dest.get(name)
         if img is None:
@@ -562,10 +565,18 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(
         flat, planar = img.view(-1), v.t()  # the planar (N, C) results are (C, N) in memory
         for k in range(nc):  # one scatter per channel, with one index for all (not an index per channel)
             flat[k * hw:].scatter_(0, at, planar[k])  # (scatter_: 3-5x faster than index_copy_ on CPUs)
+        if gone is not None:
+            back = gone_at.get(nc)
+            if back is None:
+                back = gone_at[nc] = torch.add(gone[0], gone[1], alpha=(nc - 1) * hw)
+            for k in range(nc):
+                flat[k * hw:].scatter_(0, back, float(scene.background[k]) if name == "rgb" else 0.0)
         images[name] = img
     mask = dest.get("mask")
     mask = torch.zeros(b, h, w, dtype=torch.bool, device=dev) if mask is None else mask.fill_(False)
     mask.view(-1).scatter_(0, index, torch.ones_like(index, dtype=torch.bool))  # (2.5x faster than index_fill_)
+    if gone is not None:
+        mask.view(-1).scatter_(0, gone[0], False)
     cov = None
     if "coverage" in fields:
         cov = dest.get("coverage")
