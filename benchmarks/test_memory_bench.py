@@ -13,17 +13,19 @@ import sys
 
 import pytest
 
-from conftest import machine_info
+from conftest import COMPILE, machine_info
 
 HUGE = os.environ.get("TEXRELIEF_BENCH_HUGE") == "1"
 
 CHILD = r"""
 import json, sys, torch, texrelief as tr
-grid, views, size = map(int, sys.argv[1:4])
+grid, views, size, compile_ = map(int, sys.argv[1:5])
 torch.set_num_threads(1)
 mat = tr.Material.preset("stones")
 scene = tr.Scene(material=mat, grid=grid)
 cams = tr.Cameras.orbit(views, elevation=40.0, distance=3.2, width=size, height=size)
+if compile_:  # compiled before the measure: the compilation's own memory is not the render's
+    tr.render(scene, cams, compile=True)
 def status(k):
     for line in open("/proc/self/status"):
         if line.startswith(k):
@@ -33,7 +35,7 @@ gc.collect()
 ctypes.CDLL("libc.so.6").malloc_trim(0)  # freed heap pages still resident would hide the render's peak
 open("/proc/self/clear_refs", "w").write("5")
 base = status("VmRSS:")
-res = tr.render(scene, cams)
+res = tr.render(scene, cams, compile=bool(compile_))
 peak = status("VmHWM:") - base
 out = sum(t.numel() * t.element_size() for t in (res.rgb, res.mask, res.depth, res.position, res.normal, res.uv,
                                                  res.albedo, res.ao, res.coverage))
@@ -41,17 +43,20 @@ maps = sum(getattr(mat, n).numel() * 4 for n in ("albedo", "height", "normal", "
 print(json.dumps({"peak": peak, "outputs": out, "maps": maps}))
 """
 
-CASES = [(100, 32, 256), (1000, 4, 512)] + ([(10000, 1, 512), (100, 64, 1024)] if HUGE else [])
+# (grid, views, size, compiled): compiled, a coarse grid's chunks are wider (render.PIXELS_PER_CHUNK_COMPILED)
+CASES = [(100, 32, 256, 0), (1000, 4, 512, 0)] + ([(100, 16, 256, 1)] if COMPILE[-1] else []) \
+    + ([(10000, 1, 512, 0), (100, 64, 1024, 0)] if HUGE else [])
 
 
-@pytest.mark.parametrize("grid,views,size", CASES, ids=[f"grid{g}-{v}x{s}" for g, v, s in CASES])
-def test_peak_memory(benchmark, grid, views, size):
+@pytest.mark.parametrize("grid,views,size,compile_", CASES,
+                         ids=[f"grid{g}-{v}x{s}" + ("-compiled" if c else "") for g, v, s, c in CASES])
+def test_peak_memory(benchmark, grid, views, size, compile_):
     benchmark.group = "peak-memory"
     box = {}
 
     def run():
-        r = subprocess.run([sys.executable, "-c", CHILD, str(grid), str(views), str(size)], capture_output=True,
-                           text=True, timeout=3000)
+        r = subprocess.run([sys.executable, "-c", CHILD, str(grid), str(views), str(size), str(compile_)],
+                           capture_output=True, text=True, timeout=3000)
         assert r.returncode == 0, r.stderr
         box.update(json.loads(r.stdout.strip().splitlines()[-1]))
     benchmark.pedantic(run, rounds=1, iterations=1)

@@ -59,6 +59,36 @@ def test_default_chunks_widen_with_threads_only_for_large_batches(threads):
         torch.set_num_threads(saved)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_compiled_chunks_are_wider_on_coarse_grids_still_two_per_batch(threads):
+    """Compiled on a CPU, a coarse grid's default chunk is up to PIXELS_PER_CHUNK_COMPILED pixels
+    but never more than half the batch (the peak: chunks of a whole 16-view batch passed 2x the
+    returned buffers), never narrower than the eager chunk; a fine grid keeps the eager chunk; a
+    budget still halves it until it fits."""
+    from texrelief.raster import fine_grid
+    from texrelief.render import PIXELS_PER_CHUNK_COMPILED
+    coarse, fine = Scene(material=Material.neutral()), Scene(material=Material.neutral(), grid=1000)
+    saved = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for views, size in [(1, 256), (2, 256), (8, 256), (16, 256), (32, 256), (4, 512), (100, 64)]:
+            cams = Cameras.orbit(views, width=size, height=size)
+            eager, comp = plan_batch(coarse, cams, None), plan_batch(coarse, cams, None, compile=True)
+            assert eager <= comp <= views
+            if comp > eager:  # widened: within the compiled chunk, 2 or more chunks a batch
+                assert comp * size * size <= PIXELS_PER_CHUNK_COMPILED and views // comp >= 2
+            assert fine_grid(1000, size, size) or size == 64
+            if fine_grid(1000, size, size):
+                assert plan_batch(fine, cams, None, compile=True) == plan_batch(fine, cams, None)
+        cams = Cameras.orbit(16, width=256, height=256)
+        wide = plan_batch(coarse, cams, None, compile=True)
+        assert wide == 8  # the default scene's benchmark: two chunks of 8 views (4 eager on one thread)
+        budget = estimate_memory(coarse, cams, wide // 2)["total"]
+        assert plan_batch(coarse, cams, budget, compile=True) == wide // 2
+    finally:
+        torch.set_num_threads(saved)
+
+
 def test_refusal_says_what_to_lower():
     scene = Scene(material=Material.neutral())
     cams = Cameras.orbit(64, width=1024, height=1024)

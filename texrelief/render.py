@@ -34,6 +34,14 @@ ANISOTROPY = 8
 #: smaller batches keep the one-thread chunks (with half the batch in flight the peak passes 2x)
 PIXELS_PER_CHUNK = 1 << 18
 PIXELS_PER_CHUNK_CUDA = 1 << 22
+#: compiled on a CPU, chunks up to this many pixels, still 2 or more per batch: a compiled chunk
+#: holds fewer temporaries (fused), and each pays a fixed cost of Dynamo calls (a 32-layer march,
+#: ~33 a chunk). 16 views of the default scene in chunks of 8 against 4 (AMD machine): x0.98 on one
+#: thread, x0.93 on two; 32-layer occlusion x0.89 / x0.83; peak 1.78x / 1.85x the returned buffers
+#: (1.66x / 1.63x in chunks of 4); chunks of 16 views passed 2x (2.22x). Not for fine grids (see
+#: raster.fine_grid): the 1000x1000 grid, 4 views at 512x512, in chunks of 2 was x0.98 at a peak of
+#: 1.85x against 1.42x
+PIXELS_PER_CHUNK_COMPILED = 1 << 19
 #: working bytes per pixel of a chunk in flight, per byte of the dtype (z-buffer, the drawn pixels'
 #: surface and shading temporaries; measured peak over several scenes, rounded up)
 _WORK_FLOATS = 32
@@ -81,8 +89,11 @@ def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch
 
 
 def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=torch.float32,
-               batch_size: int | None = None, outputs=None, budget: str | None = None) -> int:
-    """Views per chunk that keep :func:`estimate_memory` under ``max_memory`` bytes.
+               batch_size: int | None = None, outputs=None, budget: str | None = None,
+               compile: bool = False) -> int:
+    """Views per chunk that keep :func:`estimate_memory` under ``max_memory`` bytes (``compile``:
+    for a compiled render, whose default chunks on a CPU are wider, see
+    :data:`PIXELS_PER_CHUNK_COMPILED`).
 
     Raises :class:`~texrelief.TexreliefError` saying what to lower when even one view
     per chunk does not fit (``budget``: what the limit is, for that message; default
@@ -96,6 +107,8 @@ def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=tor
         bs = max(1, PIXELS_PER_CHUNK // hw)
         wider = max(1, PIXELS_PER_CHUNK * torch.get_num_threads() // hw)
         bs = max(bs, min(wider, b // 4))  # more threads: wider chunks, still 4 or more per batch
+        if compile and not fine_grid(scene.grid, cameras.height, cameras.width):
+            bs = max(bs, min(PIXELS_PER_CHUNK_COMPILED // hw, b // 2))
     else:
         bs = max(1, PIXELS_PER_CHUNK_CUDA // hw)
     bs = min(bs, b)
@@ -247,7 +260,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         device, dtype: override the material's; dtype float32 or float64 (a
             :class:`~texrelief.TexreliefError` names any other, and a device torch cannot use).
         batch_size: views rendered at once (default: :data:`PIXELS_PER_CHUNK` pixels per chunk
-            on a CPU, wider with more threads for large batches, :data:`PIXELS_PER_CHUNK_CUDA` on CUDA).
+            on a CPU, wider with more threads for large batches and compiled, :data:`PIXELS_PER_CHUNK_CUDA`
+            on CUDA).
         keep_gbuffer: also return the raw G-buffer.
         progress: optional callable ``progress(done_views, total_views)``, called after each
             chunk of views (once, with ``(B, B)``, where they are rendered in one chunk).
@@ -291,12 +305,12 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     if batch_size is not None and batch_size < 1:
         raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
     fields = _outputs(outputs)
-    batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields)
+    batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields, compile=compile)
     if max_memory is None:  # no budget: still within what the device has, split or refused before any work
         free = available_memory(device)
         if estimate_memory(scene, cameras, batch_size, dtype, fields)["total"] > free:
             batch_size = plan_batch(scene, cameras, free, dtype, batch_size, fields,
-                                    budget=f"the memory available on {device}")
+                                    budget=f"the memory available on {device}", compile=compile)
     with _flush_denormals(), compiling(compile):
         prep = _Prepared(scene, device, dtype)
         if batch_size >= b:
