@@ -269,7 +269,7 @@ def test_half_precision_maps_are_the_exact_maps_rounded_once(dtype):
     # central differences of those heights, wrapped (a map varying in u alone: Sobel's rows agree)
     slope = (torch.roll(hu, -1, 1) - torch.roll(hu, 1, 1)) * ww / 2
     want = (analytic_normal(slope, torch.zeros_like(slope), scale) + 1) / 2
-    eps = torch.finfo(dtype).eps  # one rounding of values in [0.5, 1) is at most eps / 2 ... of [0, 1) eps
+    eps = torch.finfo(dtype).eps  # one rounding of a value in [0, 1] is at most eps / 2: eps bounds it, with room
     assert (got[0].double() - want).abs().max() <= eps + 1e-6
     g = torch.Generator().manual_seed(5)
     small = torch.rand(1, 1, 7, 6, generator=g).to(dtype)
