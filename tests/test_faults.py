@@ -265,12 +265,17 @@ class _KillsWorker1(RenderDataset):
 
 def test_a_killed_dataloader_worker_is_an_error_not_a_hang():
     ds = _KillsWorker1({**TINY, "image": {"width": 8, "height": 8}, "grid": 2}, length=8)
-    dl = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2, collate_fn=collate, timeout=30)
+    # No ``timeout=``: with one, DataLoader blocks on its queue for the whole timeout and looks at its workers
+    # only then, so a death that its SIGCHLD handler's error misses (raised inside some object's ``__del__``
+    # during garbage collection, it is swallowed: a CI run saw exactly that) was found after the 30 s.
+    # Without one it also checks every worker's liveness every MP_STATUS_CHECK_INTERVAL (5 s), which a
+    # swallowed signal cannot defeat.
+    dl = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2, collate_fn=collate)
     t0 = time.monotonic()
     with pytest.raises(RuntimeError, match=r"DataLoader worker \(pid.*(is killed by signal|exited unexpectedly)"):
         for _ in dl:
             pass
-    assert time.monotonic() - t0 < 25  # found out at once, not by the timeout
+    assert time.monotonic() - t0 < 25  # found out at once (the signal) or at the first 5 s liveness check
 
 
 def test_a_dataloader_worker_that_cannot_read_a_map_names_the_file(tmp_path):
