@@ -169,9 +169,10 @@ def test_png_bomb_is_refused_from_its_header_naming_the_limit(tmp_path, w, h):
     t = time.perf_counter()
     with pytest.raises(MapError) as e:
         read_image(p)
-    assert time.perf_counter() - t < 1, "a bomb must be refused before decoding"
+    assert time.perf_counter() - t < 10  # a hang guard; "before decoding" is the memory check below
     msg = str(e.value)
     assert str(p) in msg and str(MAX_PIXELS) in msg and f"{w}x{h}" in msg
+    _assert_refused_without_allocating(p)
 
 
 @pytest.mark.parametrize("w,h", [(60_000, 60_000), (20_000, 20_000), (65_535, 65_535)])
@@ -187,9 +188,17 @@ def test_jpeg_bomb_is_refused_naming_the_file_and_the_limit(tmp_path, w, h):
             read_image(p)
     assert not [w for w in caught if "DecompressionBomb" in w.category.__name__], \
         "Pillow's DecompressionBombWarning leaks (printed on the command's stderr)"
-    assert time.perf_counter() - t < 1
+    assert time.perf_counter() - t < 10  # a hang guard; "before decoding" is the memory check below
     msg = str(e.value)
     assert str(p) in msg and str(MAX_PIXELS) in msg, msg
+    _assert_refused_without_allocating(p)
+
+
+def _assert_refused_without_allocating(p):
+    """Refused before decoding: the smallest bomb here declares 1.2 GB of pixels (20000^2 8-bit RGB)."""
+    outcome, grew_mib = _in_child(read_image, p)  # peak memory is per process: measure in a fresh fork
+    assert outcome.startswith("MapError") and str(p) in outcome, outcome
+    assert grew_mib < 256, f"refusing {p.name} raised peak memory by {grew_mib:.0f} MiB"
 
 
 def test_bomb_through_the_command_is_exit_2_naming_the_file(tmp_path):
@@ -464,7 +473,7 @@ def test_png_chunk_declaring_a_huge_length_is_refused_without_allocating_it(tmp_
     outcome, grew_mib = _in_child(read_image, p)  # peak memory is per process: measure in a fresh fork
     assert outcome.startswith("MapError") and str(p) in outcome, outcome
     assert grew_mib < 256, f"reading a {len(data)}-byte file raised peak memory by {grew_mib:.0f} MiB"
-    assert time.perf_counter() - t < 2
+    assert time.perf_counter() - t < 10  # a hang guard; the memory bound above is the check
 
 
 def _in_child(fn, *args):
