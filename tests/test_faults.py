@@ -224,7 +224,10 @@ KILL_SPEC = {**TINY, "grid": 20, "image": {"width": 64, "height": 64}}
 
 
 def test_a_killed_process_of_two_resumes_and_the_manifest_lists_every_shard_once(tmp_path, capsys):
-    spec, out, n = spec_file(tmp_path, KILL_SPEC), tmp_path / "ds", 24  # 12 shards, 6 per process
+    # 36 shards, 18 per process: process 0 takes a second or more to write its own, a window that a loaded
+    # machine's scheduling delay between its first shard and the SIGKILL cannot close
+    spec, out, n = spec_file(tmp_path, KILL_SPEC), tmp_path / "ds", 72
+    shards, mine = n // S, n // S // 2
     procs = [_cli(spec, out, n, "--shard-index", str(i), "--num-shards", "2") for i in (0, 1)]
     t0 = time.monotonic()
     while not (out / "shard-000000.tar").exists():  # process 0's first shard
@@ -238,12 +241,13 @@ def test_a_killed_process_of_two_resumes_and_the_manifest_lists_every_shard_once
     assert procs[1].returncode == 0, err
     assert "this process's shards are complete" in err and not (out / "manifest.json").exists(), err
     have = complete_shards(out)
-    assert all(gen.shard_name(s) in have for s in range(1, 12, 2))  # the survivor finished all of its own
+    assert all(gen.shard_name(s) in have for s in range(1, shards, 2))  # the survivor finished all of its own
     done0 = [t for t in have if int(t[6:12]) % 2 == 0]
-    assert 1 <= len(done0) < 6, have  # killed mid-run
+    assert 1 <= len(done0) < mine, have  # killed mid-run
     rc, err = run_main(argv(spec, out, n, "--shard-index", "0", "--num-shards", "2"), capsys)
     assert rc == 0, err
-    assert f"6 of 12 shards, {len(done0)} complete" in err and "all 12 shards (24 samples) complete" in err, err
+    assert f"{mine} of {shards} shards, {len(done0)} complete" in err, err
+    assert f"all {shards} shards ({n} samples) complete" in err, err
     rc, _ = run_main(argv(spec, tmp_path / "clean", n), capsys)
     assert rc == 0
     assert_clean_end(out, files(tmp_path / "clean"))

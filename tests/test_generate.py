@@ -203,7 +203,9 @@ def wait_for_first_shard(proc, out, timeout=120):
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM], ids=["SIGKILL", "SIGINT", "SIGTERM"])
 def test_interrupted_run_resumes_to_exactly_n_samples(tmp_path, sig):
-    spec, out, n = spec_file(tmp_path, KILL_SPEC), tmp_path / "ds", 40
+    # 60 shards: the run takes seconds after its first, a window that a loaded machine's scheduling delay
+    # between seeing that shard and the signal cannot close (at 40 samples it was about one second)
+    spec, out, n = spec_file(tmp_path, KILL_SPEC), tmp_path / "ds", 120
     proc = start(spec, out, n, 2)
     wait_for_first_shard(proc, out)
     proc.send_signal(sig)
