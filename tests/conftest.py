@@ -22,6 +22,13 @@ def pytest_addoption(parser):
     parser.addoption("--device", default="cpu", help="torch device to run the tests on (cpu, cuda, ...)")
 
 
+@pytest.fixture(autouse=True)
+def _seeded():
+    """Every test draws the same random tensors on every run (their tests state properties, but a CI
+    failure must replay), whichever xdist worker and order it runs in."""
+    torch.manual_seed(0)
+
+
 @pytest.fixture(scope="session")
 def device(request):
     name = request.config.getoption("--device")

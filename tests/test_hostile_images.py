@@ -437,7 +437,7 @@ def _seed_files():
 SEED_FILES = _seed_files()
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sampled_from(sorted(SEED_FILES)), st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)),
                                                      min_size=1, max_size=6), st.integers(0, 10_000), st.booleans())
 def test_damaged_image_loads_or_is_refused_naming_the_file(tmp_path_factory, kind, flips, cut, truncate):
