@@ -129,6 +129,42 @@ def test_corrupt_shard_is_redone_and_a_grown_count_keeps_full_shards(tmp_path):
     check_manifest(tmp_path / "ds", 8)
 
 
+def test_each_shard_says_how_it_was_rendered_and_a_resume_another_way_is_said(tmp_path):
+    """The sidecars and the manifest record device, compile, batch size and versions; resuming with
+    another batch size (which changes float bits, not the samples) keeps the shards, says so, and the
+    manifest lists each shard's own way."""
+    spec, out = spec_from_dict(TINY), tmp_path / "ds"
+    msgs = []
+    generate(spec, out, count=3, shard_size=2, batch_size=1, progress=False, log=msgs.append)  # shard 1 of 2 here
+    os.remove(out / "shard-000001.tar")  # (as if the run had stopped before it)
+    first = json.loads((out / "shard-000000.json").read_text())["rendered"]
+    assert first == {"device": "cpu", "compile": False, "batch_size": 1, "torch": torch.__version__,
+                     "texrelief": __import__("texrelief").__version__}
+    assert not any("note:" in m for m in msgs)
+    msgs.clear()
+    r = generate(spec, out, count=3, shard_size=2, batch_size=2, progress=False, log=msgs.append)
+    assert r["kept"] == 1 and r["rendered"] == 1
+    notes = [m for m in msgs if "note:" in m]
+    assert len(notes) == 1 and "batch_size 1" in notes[0] and "batch_size 2" in notes[0], msgs
+    assert "compile" not in notes[0] and "device" not in notes[0], notes  # only what differs
+    man = check_manifest(out, 3)
+    assert [sh["rendered"]["batch_size"] for sh in man["shards"]] == [1, 2]
+    # the same way again: nothing to say; a sidecar of an earlier texrelief (no "rendered"): nothing either
+    os.remove(out / "shard-000001.tar")
+    msgs.clear()
+    generate(spec, out, count=3, shard_size=2, batch_size=1, progress=False, log=msgs.append)
+    assert not any("note:" in m for m in msgs), msgs
+    side = json.loads((out / "shard-000000.json").read_text())
+    del side["rendered"]
+    (out / "shard-000000.json").write_text(json.dumps(side))
+    os.remove(out / "shard-000001.tar")
+    msgs.clear()
+    generate(spec, out, count=3, shard_size=2, batch_size=2, progress=False, log=msgs.append)
+    assert not any("note:" in m for m in msgs), msgs
+    man = check_manifest(out, 3)
+    assert "rendered" not in man["shards"][0] and man["shards"][1]["rendered"]["batch_size"] == 2
+
+
 @pytest.mark.parametrize("args, match", [
     (["--count", "0"], r"--count: expected an integer in \[1"),
     (["--count", "3", "--shard-size", "0"], r"--shard-size: expected an integer in \[1"),

@@ -8,9 +8,10 @@ samples ``0 .. N-1`` of a :class:`~texrelief.spec.Spec` (the built-in
   each as ``KEY.png`` (8-bit rgb), ``KEY.npz`` (float buffers, K, extrinsics)
   and ``KEY.json`` (every parameter), written by ``webdataset.TarWriter``;
 - ``DIR/shard-000000.json``, ... : a sidecar per complete shard (its sample
-  range, byte count, SHA-256 and the run id);
-- ``DIR/manifest.json``: the spec, seed, and the shard list with counts and
-  checksums, written once every shard is complete.
+  range, byte count, SHA-256, the run id, and how it was rendered: ``rendered``,
+  see :func:`render_path`);
+- ``DIR/manifest.json``: the spec, seed, and the shard list with counts,
+  checksums and ``rendered``, written once every shard is complete.
 
 Scaling out: process I of K (``--shard-index I --num-shards K``, or ``RANK`` /
 ``WORLD_SIZE`` from torchrun) does the shards s with ``s % K == I``; the layout
@@ -77,9 +78,46 @@ def sidecar_name(s: int) -> str:
 
 
 def run_id(spec: Spec, shard_size: int, compress: bool) -> str:
-    """What a shard's bytes depend on (the spec, its seed, the shard size, the npz compression)."""
+    """What a dataset is: the spec, its seed, the shard size, the npz compression. A folder of another
+    run id is refused. How a shard was rendered (:func:`render_path`) is not in it: resuming on
+    another device, compiled or not, or with another batch size is allowed and said."""
     d = {"format": FORMAT, "spec": spec_to_dict(spec), "shard_size": shard_size, "compress": compress}
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+def render_path(device, compile: bool, batch_size: int | None) -> dict:
+    """How a shard is rendered, recorded in its sidecar and the manifest (``rendered``): the device
+    type, ``compile``, the views per render call (``None``: render's own chunks), torch's and
+    texrelief's versions. Shards that differ in it hold the same samples to float rounding (eager
+    against compiled ~1e-4, an 8-bit pixel now and then one level apart; batch sizes in the last
+    bits), not the same bytes."""
+    import torch
+
+    from . import __version__
+    return {"device": torch.device(device).type, "compile": bool(compile), "batch_size": batch_size,
+            "torch": torch.__version__, "texrelief": __version__}
+
+
+def _mixed_paths(out, kept: list, path: dict) -> str | None:
+    """A line saying how the complete shards ``kept`` were rendered where that is not ``path``
+    (None when they all were, or when their sidecars, from an earlier texrelief, do not say)."""
+    other: dict = {}
+    for s in kept:
+        was = (_read_sidecar(os.path.join(out, sidecar_name(s))) or {}).get("rendered")
+        if isinstance(was, dict) and was != path:
+            for k in sorted(set(was) | set(path)):
+                if was.get(k) != path.get(k):
+                    other.setdefault(k, set()).add(_said(was.get(k)))
+    if not other:
+        return None
+    was = ", ".join(f"{k} {' / '.join(sorted(v))}" for k, v in sorted(other.items()))
+    now = ", ".join(f"{k} {_said(path.get(k))}" for k in sorted(other))
+    return (f"complete shards here were rendered with {was}; this run renders with {now}: the samples agree "
+            "to float rounding, not byte for byte (each shard's sidecar and the manifest say how it was rendered)")
+
+
+def _said(v) -> str:
+    return "default" if v is None else str(v)
 
 
 @dataclass(frozen=True)
@@ -145,26 +183,31 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
         os.remove(os.path.join(out, MANIFEST))
     mine = lay.mine()
     _remove_stale_tmp(out, mine)
-    todo, kept = [], 0
+    todo, done = [], []
     for s in mine:
         why = _shard_state(out, lay, s, run)
         if why is None:
-            kept += 1
+            done.append(s)
         else:
             if why != "missing":
                 log(f"texrelief generate: {shard_name(s)}: {why}; rendering it again")
             todo.append(s)
+    kept = len(done)
+    path = render_path(device, compile, batch_size)
+    mixed = _mixed_paths(out, done, path) if todo else None
     n_todo = sum(len(lay.samples(s)) for s in todo)
     who = f"process {lay.rank} of {lay.world}: " if lay.world > 1 else ""
     log(f"texrelief generate: {who}{len(mine)} of {lay.num_shards} shards, {kept} complete, "
         f"{len(todo)} to render ({n_todo} samples) into {out}")
+    if mixed:
+        log(f"texrelief generate: note: {mixed}")
     from tqdm import tqdm
     bar = tqdm(total=n_todo, unit="sample", disable=not progress, dynamic_ncols=True, smoothing=0.1,
                desc=f"rank {lay.rank}" if lay.world > 1 else "generate")
     t0 = time.perf_counter()
     try:
         for s in todo:
-            _write_shard(out, lay, s, run, spec, device, batch_size, compress, bar.update, compile)
+            _write_shard(out, lay, s, run, spec, device, batch_size, compress, bar.update, compile, path)
     finally:
         bar.close()
     dt = time.perf_counter() - t0
@@ -328,7 +371,7 @@ def _fsync_dir(path) -> None:
 
 
 def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, compress, advance,
-                 compile: bool = False) -> None:
+                 compile: bool = False, path: dict | None = None) -> None:
     """Render shard ``s`` into a temporary file; sidecar, then rename: the tar appears only when complete."""
     import webdataset as wds
     final, side_path = os.path.join(out, shard_name(s)), os.path.join(out, sidecar_name(s))
@@ -359,7 +402,8 @@ def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, c
             os.fsync(raw.fileno())
         _fault("tar-synced")
         side = {"format": FORMAT, "run": run, "shard": s, "file": shard_name(s), "first": r.start,
-                "count": len(r), "bytes": hf.n, "sha256": hf.h.hexdigest()}
+                "count": len(r), "bytes": hf.n, "sha256": hf.h.hexdigest(),
+                "rendered": path or render_path(device, compile, batch_size)}
         _write_atomic(side_path, _json_bytes(side), "sidecar")
         placed = True
         _fault("sidecar-placed")
@@ -390,6 +434,8 @@ def _write_manifest_if_complete(out, lay: Layout, run, spec, compress) -> str | 
             return None
         side = _read_sidecar(os.path.join(out, sidecar_name(s)))
         shards.append({k: side[k] for k in ("file", "first", "count", "bytes", "sha256")})
+        if "rendered" in side:  # (a sidecar of an earlier texrelief does not say)
+            shards[-1]["rendered"] = side["rendered"]
     from . import __version__
     man = {"format": FORMAT, "texrelief": __version__, "run": run, "seed": spec.seed, "count": lay.count,
            "shard_size": lay.shard_size, "num_shards": lay.num_shards, "npz_compressed": compress,
