@@ -25,6 +25,7 @@ import torch  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import texrelief as tr  # noqa: E402
 from interleave import interleaved  # noqa: E402
+from texrelief.bench import standard_views  # noqa: E402
 
 
 def main():
@@ -42,7 +43,7 @@ def main():
     tr.tune_allocator()  # as the benchmarks do
     views = 16
     scene = tr.Scene(material=tr.Material.preset("stones"))
-    cams = tr.Cameras.orbit(views, elevation=40.0, distance=3.2, azimuth0=20.0, width=256, height=256)
+    cams = standard_views(views)
     maps, settings, gl_views = G.from_texrelief(scene, cams)
     gl.set_scene(maps, settings)
 

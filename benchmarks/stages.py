@@ -18,10 +18,11 @@ import time
 
 import torch
 
-from texrelief import Cameras, Material, Parallax, Scene, render
+from texrelief import Material, Parallax, Scene, render
 from texrelief import raster as R
 from texrelief._compile import compiling
 from texrelief.allocator import tune_allocator_unless_disabled
+from texrelief.bench import standard_views
 from texrelief.gbuffer import grid_surface
 from texrelief.render import _assemble, _Prepared, _flush_denormals, shade
 
@@ -52,7 +53,7 @@ def main():
     else:
         scene = Scene(material=Material.preset("bricks"), grid=args.grid, displace=False,
                       parallax=Parallax(mode=args.parallax, layers=32))
-    cams = Cameras.orbit(args.views, elevation=40.0, distance=3.2, azimuth0=20.0, width=args.size, height=args.size)
+    cams = standard_views(args.views, args.size)
     nv = args.views
     sl = slice(0, nv)
     cpu = torch.device("cpu")

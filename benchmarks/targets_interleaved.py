@@ -29,10 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import texrelief as tr  # noqa: E402
 from interleave import interleaved  # noqa: E402
 from texrelief.allocator import tune_allocator_unless_disabled  # noqa: E402
-
-
-def orbit(n, size=256):
-    return tr.Cameras.orbit(n, elevation=40.0, distance=3.2, azimuth0=20.0, width=size, height=size)
+from texrelief.bench import standard_views as orbit  # noqa: E402
 
 
 def cases(target: str, compile_: bool) -> tuple:

@@ -23,7 +23,8 @@ grid, views, size, compile_ = map(int, sys.argv[1:5])
 torch.set_num_threads(1)
 mat = tr.Material.preset("stones")
 scene = tr.Scene(material=mat, grid=grid)
-cams = tr.Cameras.orbit(views, elevation=40.0, distance=3.2, width=size, height=size)
+from texrelief.bench import standard_views
+cams = standard_views(views, size)  # the other benchmarks' views (until 2026-12: azimuth0 0 here)
 if compile_:  # compiled before the measure: the compilation's own memory is not the render's
     tr.render(scene, cams, compile=True)
 def status(k):

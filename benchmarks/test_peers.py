@@ -25,14 +25,15 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 from conftest import DEVICE, run_views  # noqa: E402
-from texrelief import Cameras, Material, Scene, render  # noqa: E402
+from texrelief import Material, Scene, render  # noqa: E402
+from texrelief.bench import standard_views  # noqa: E402
 
 VIEWS, SIZE = 16, 256
 PNG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "peers.png")
 
 
 def orbit(n=VIEWS, size=SIZE):
-    return Cameras.orbit(n, elevation=40.0, distance=3.2, azimuth0=20.0, width=size, height=size, device=DEVICE)
+    return standard_views(n, size, DEVICE)
 
 
 @pytest.fixture(scope="module")

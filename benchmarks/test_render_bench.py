@@ -9,7 +9,8 @@ their own in the same run, so compare their medians.
 import pytest
 
 from conftest import COMPILE, DEVICE, run_views
-from texrelief import Cameras, Material, Parallax, Scene, Shadows, render
+from texrelief import Material, Parallax, Scene, Shadows, render
+from texrelief.bench import standard_views
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +24,7 @@ def bricks():
 
 
 def orbit(n, size=256):
-    return Cameras.orbit(n, elevation=40.0, distance=3.2, azimuth0=20.0, width=size, height=size, device=DEVICE)
+    return standard_views(n, size, DEVICE)
 
 
 @pytest.mark.parametrize("compile_", COMPILE, ids=lambda c: "compiled" if c else "eager")

@@ -20,6 +20,16 @@ CASES = {
 }
 
 
+#: the orbit every standard case and benchmark views the scene from (``benchmarks/``, ``texrelief bench``)
+ORBIT = {"elevation": 40.0, "distance": 3.2, "azimuth0": 20.0}
+
+
+def standard_views(n: int, size: int = 256, device=None):
+    """The benchmarks' ``n`` views (:data:`ORBIT`) at ``size x size``."""
+    from .cameras import Cameras
+    return Cameras.orbit(n, **ORBIT, width=size, height=size, device=device)
+
+
 def _commit() -> str:
     try:
         here = os.path.dirname(os.path.abspath(__file__))
@@ -31,7 +41,6 @@ def _commit() -> str:
 
 
 def _case(name: str, device, quick: bool):
-    from .cameras import Cameras
     from .materials import Material
     from .scene import Parallax, Scene
     size, views = (128, 4) if quick else (256, 16)
@@ -44,7 +53,7 @@ def _case(name: str, device, quick: bool):
     else:
         scene = Scene(material=Material.preset("stones", device=device), grid=300 if quick else 1000)
         size, views = (256, 2) if quick else (512, 4)
-    cams = Cameras.orbit(views, elevation=40.0, distance=3.2, azimuth0=20.0, width=size, height=size, device=device)
+    cams = standard_views(views, size, device)
     return scene, cams, kwargs
 
 
