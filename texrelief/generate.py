@@ -105,7 +105,7 @@ def _mixed_paths(out, kept: list, path: dict) -> str | None:
     for s in kept:
         was = (_read_sidecar(os.path.join(out, sidecar_name(s))) or {}).get("rendered")
         if isinstance(was, dict) and was != path:
-            for k in sorted(set(was) | set(path)):
+            for k in set(was) | set(path):
                 if was.get(k) != path.get(k):
                     other.setdefault(k, set()).add(_said(was.get(k)))
     if not other:
@@ -371,8 +371,9 @@ def _fsync_dir(path) -> None:
 
 
 def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, compress, advance,
-                 compile: bool = False, path: dict | None = None) -> None:
-    """Render shard ``s`` into a temporary file; sidecar, then rename: the tar appears only when complete."""
+                 compile: bool, path: dict) -> None:
+    """Render shard ``s`` into a temporary file; sidecar, then rename: the tar appears only when complete.
+    ``path`` is :func:`render_path` of ``device, compile, batch_size``, for the sidecar."""
     import webdataset as wds
     final, side_path = os.path.join(out, shard_name(s)), os.path.join(out, sidecar_name(s))
     tmp = _tmp_name(out, final)
@@ -403,7 +404,7 @@ def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, c
         _fault("tar-synced")
         side = {"format": FORMAT, "run": run, "shard": s, "file": shard_name(s), "first": r.start,
                 "count": len(r), "bytes": hf.n, "sha256": hf.h.hexdigest(),
-                "rendered": path or render_path(device, compile, batch_size)}
+                "rendered": path}
         _write_atomic(side_path, _json_bytes(side), "sidecar")
         placed = True
         _fault("sidecar-placed")
