@@ -558,10 +558,16 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(
     hw = h * w
     dest = dest or {}
     images = {}
-    # channels C -> flat position of channel 0 of each drawn pixel in a (B, C, H, W) image,
-    # (v C) HW + p = index + (C - 1) HW v; channel k is the same positions in the image offset by k HW
-    first_at = {1: index}
-    gone_at = {1: gone[0]} if gone is not None else {}
+    # channels C -> flat position of channel 0 of each drawn (and each discarded) pixel in a
+    # (B, C, H, W) image, (v C) HW + p = index + (C - 1) HW v; channel k is the same positions in the
+    # image offset by k HW
+    first_at, gone_at = {}, {}
+
+    def channel0(cache: dict, pix, views, nc: int):
+        at = cache.get(nc)
+        if at is None:
+            at = cache[nc] = pix if nc == 1 else torch.add(pix, views, alpha=(nc - 1) * hw)
+        return at
     for name, v in vals.items():
         img = dest.get(name)
         if img is None:
@@ -573,16 +579,12 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(
                 planes[:, k].fill_(scene.background[k])  # (fill_: an assigned float is a broadcast copy, 2x slower)
         else:
             img.zero_()
-        at = first_at.get(nc)
-        if at is None:
-            at = first_at[nc] = torch.add(index, view, alpha=(nc - 1) * hw)
+        at = channel0(first_at, index, view, nc)
         flat, planar = img.view(-1), v.t()  # the planar (N, C) results are (C, N) in memory
         for k in range(nc):  # one scatter per channel, with one index for all (not an index per channel)
             flat[k * hw:].scatter_(0, at, planar[k])  # (scatter_: 3-5x faster than index_copy_ on CPUs)
         if gone is not None:
-            back = gone_at.get(nc)
-            if back is None:
-                back = gone_at[nc] = torch.add(gone[0], gone[1], alpha=(nc - 1) * hw)
+            back = channel0(gone_at, *gone, nc)
             for k in range(nc):
                 flat[k * hw:].scatter_(0, back, float(scene.background[k]) if name == "rgb" else 0.0)
         images[name] = img
