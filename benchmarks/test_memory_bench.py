@@ -5,6 +5,18 @@ Each case runs in a fresh subprocess that returns its freed heap to the system
 just before ``render()``; ``extra_info`` holds the peak,
 the returned buffers, the maps, and ``ratio = peak / (buffers + maps)``. The
 10000x10000 grid and the 64-view 1024x1024 batch run with ``TEXRELIEF_BENCH_HUGE=1``.
+
+Each case is measured twice, in two subprocesses:
+
+- ``ratio``, ``peak_MiB``: glibc's malloc as it is. Its mmap threshold rises with the blocks a
+  process frees (up to 32 MiB), so after the warm-up render most of a render's buffers come from
+  the heap. The heap was trimmed before the measure, and each block the render puts in a free
+  part of it touches pages again. So this peak counts every page the render's blocks land on,
+  wherever the allocator puts them (which moves from one process to the next), not only the
+  blocks alive at once.
+- ``live_ratio``, ``live_peak_MiB``: ``MALLOC_MMAP_THRESHOLD_=65536``. Every block of 64 KiB or
+  more is then mapped when allocated and unmapped when freed, so the resident set follows the
+  memory the render holds at each moment, and its peak is the most it holds at once.
 """
 import json
 import os
@@ -55,13 +67,21 @@ def test_peak_memory(benchmark, grid, views, size, compile_):
     benchmark.group = "peak-memory"
     box = {}
 
-    def run():
+    def child(env=None):
         r = subprocess.run([sys.executable, "-c", CHILD, str(grid), str(views), str(size), str(compile_)],
-                           capture_output=True, text=True, timeout=3000)
+                           capture_output=True, text=True, timeout=3000, env=env)
         assert r.returncode == 0, r.stderr
-        box.update(json.loads(r.stdout.strip().splitlines()[-1]))
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    def run():
+        box.update(child())
     benchmark.pedantic(run, rounds=1, iterations=1)
+    live = child(dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536"))  # (see the module docstring)
     benchmark.extra_info.update(machine_info(1))
     benchmark.extra_info.update({k: v for k, v in box.items()})
+    base = box["outputs"] + box["maps"]
     benchmark.extra_info["peak_MiB"] = box["peak"] / 2 ** 20
-    benchmark.extra_info["ratio"] = box["peak"] / (box["outputs"] + box["maps"])
+    benchmark.extra_info["ratio"] = box["peak"] / base
+    benchmark.extra_info["live_peak"] = live["peak"]
+    benchmark.extra_info["live_peak_MiB"] = live["peak"] / 2 ** 20
+    benchmark.extra_info["live_ratio"] = live["peak"] / base

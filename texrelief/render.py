@@ -318,15 +318,13 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
             if progress is not None:
                 progress(b, b)
             return res
-        # the whole result, allocated once; each chunk of views is assembled straight into its slice
-        out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
         gb = None
         ahead = _raster_ahead(scene, cameras, batch_size, device)
         if ahead and max_memory is not None and estimate_memory(scene, cameras, batch_size, dtype, fields)["total"] \
                 + _ahead_bytes(cameras, ahead, batch_size) > max_memory:
             ahead = 0  # (outside the plan: within the budget only where it leaves room for them)
         hw = cameras.height * cameras.width
-        zgroup = None
+        zgroup = out = None
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
             zbuf = None
@@ -335,6 +333,16 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
                 if s0 == g0:
                     zgroup = _rasterize_views(prep, cameras[g0:g0 + ahead], slice(g0, g0 + ahead), ahead // batch_size)
                 zbuf = zgroup[(s0 - g0) * hw:(sl.stop - g0) * hw]
+            if out is None:
+                # the whole result, allocated once; each chunk of views is assembled straight into
+                # its slice. Allocated after the first group's z-buffers are drawn ahead: once
+                # glibc's mmap threshold has risen (after a first render) the rasterizer's freed
+                # blocks (~60 MB for 16 views) stay in its heap, and the result then takes part of
+                # them instead of pages of its own. 16 views compiled, one thread, 6 processes
+                # each, after a trimmed heap: resident peak 1.66-1.81x the returned buffers + maps,
+                # against 1.79-2.02x allocated before; what the render holds at once is 1.40x
+                # either way (benchmarks/test_memory_bench.py's live_ratio), the speed the same
+                out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
             dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
             part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest, zbuf)
             if dest is None:
