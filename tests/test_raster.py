@@ -307,6 +307,46 @@ def test_dense_keys_32_bit_form_gives_the_int64_form_keys(monkeypatch):
     assert ids_seen > 2 ** 31 - 100 and empty > 1000 and drawn > 1000
 
 
+def test_keys_both_forms_build_the_documented_key():
+    """raster._keys, in both of its forms (int64 ids: eager, and compiled where ids are int64, as
+    on CUDA; int32 ids, as compiled on the CPU), gives the key ``(float32 bits of depth) * 2**32 +
+    id`` computed here in Python integers, and EMPTY where not inside or the depth is outside
+    [near, far] (NaN, negative, past the far plane), for (K,) ids broadcast over (bh, bw, K)
+    candidates as the dense blocks call it."""
+    import struct
+
+    from texrelief import raster as R
+    g = torch.Generator().manual_seed(5)
+    bh, bw, k = 6, 10, 66
+    depth = torch.rand(bh * bw * k, generator=g) * 120 - 10  # below near, in range, past far
+    depth[::97] = float("nan")
+    depth[1::89] = 0.01  # the near and far planes themselves are in range
+    depth[2::83] = 100.0
+    depth = depth.view(bh, bw, k)
+    inside = torch.rand(bh, bw, k, generator=g) > 0.3
+    tid64 = torch.randint(0, 2 ** 32, (k,), generator=g)  # int64 ids use the whole low half
+    tid64[:8] = torch.tensor([0, 1, 2 ** 31 - 1, 2 ** 31, 2 ** 32 - 2, 2 ** 32 - 1, 7, 2 ** 30])
+
+    def f32(x):
+        return struct.unpack("<f", struct.pack("<f", x))[0]
+    near, far = f32(0.01), f32(100.0)  # (a float32 tensor is compared with the constants in float32)
+
+    def expected(tid):
+        out = []
+        ids = tid.expand(bh, bw, k).reshape(-1).tolist()
+        for d, i, t in zip(depth.reshape(-1).tolist(), inside.reshape(-1).tolist(), ids):
+            bits = struct.unpack("<i", struct.pack("<f", d))[0]
+            ok = i and near <= d <= far
+            out.append(bits * 2 ** 32 + (t & 0xFFFFFFFF) if ok else R.EMPTY)
+        return torch.tensor(out, dtype=torch.int64).view(bh, bw, k)
+
+    want64 = expected(tid64)
+    assert (want64 == R.EMPTY).sum() > 1000 and (want64 != R.EMPTY).sum() > 1000
+    assert torch.equal(R._keys(depth, tid64, inside), want64)
+    tid32 = tid64 % 2 ** 31
+    assert torch.equal(R._keys(depth, tid32.to(torch.int32), inside), expected(tid32))
+
+
 def test_vertex_major_set_up_gives_the_planar_set_up_records(monkeypatch):
     """raster._setup_sorted on the vertex-major copy of a block's records (the form compiled CPU
     renders of coarse grids use, see raster.rasterize_grid) gives exactly the records and corner
