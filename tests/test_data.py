@@ -143,6 +143,24 @@ def test_dataloader_with_two_workers_yields_each_index_once():
     assert torch.equal(got[5], ds[5]["rgb"])  # the same sample whichever dataset or worker renders it
 
 
+@pytest.mark.parametrize("context", ["forkserver", "spawn"])
+def test_dataloader_workers_that_are_not_forked_render_the_same_samples(context):
+    """Workers started by forkserver (Python 3.14's default on Linux) or spawn (the default on macOS
+    and Windows) get the datasets pickled, not inherited: each index comes once, and each sample is
+    the one the dataset renders in this process."""
+    s = tiny(image={"width": 8, "height": 8}, grid=2)
+    ds = RenderDataset(s, length=5)
+    dl = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2, collate_fn=collate, multiprocessing_context=context)
+    got = {i: rgb for b in dl for i, rgb in zip(b["index"].tolist(), b["rgb"])}
+    assert sorted(got) == list(range(5))
+    for i in (0, 4):
+        assert torch.equal(got[i], ds[i]["rgb"])
+    it = RenderIterableDataset(s, count=5, chunk=2)
+    dl = torch.utils.data.DataLoader(it, batch_size=2, num_workers=2, collate_fn=collate, multiprocessing_context=context)
+    got = {i: rgb for b in dl for i, rgb in zip(b["index"].tolist(), b["rgb"])}
+    assert sorted(got) == list(range(5)) and torch.equal(got[3], ds[3]["rgb"])
+
+
 @pytest.mark.parametrize("count, chunk, world", [(9, 2, 2), (10, 3, 3), (1, 4, 2), (12, 1, 5), (0, 2, 2)])
 def test_iterable_ranks_split_without_overlap_and_length_is_right(count, chunk, world):
     s = tiny(image={"width": 2, "height": 2}, grid=1, materials=[{"preset": "stones", "size": 8}])
