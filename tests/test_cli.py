@@ -125,6 +125,34 @@ def test_bench_prints_views_per_second():
     assert run("bench", "--rounds", "0").returncode == 2
 
 
+@pytest.mark.parametrize("quick", [False, True])
+def test_bench_lines_say_the_sizes_that_were_rendered(monkeypatch, quick):
+    """Each line of ``texrelief bench`` (and ``--quick``) names the views, the image size and,
+    where it names one, the grid of the renders it timed (recorded here, not made)."""
+    import importlib
+    import re
+
+    from texrelief.bench import CASES, run_bench
+    rm = importlib.import_module("texrelief.render")  # (the module: ``texrelief.render`` is the function)
+    calls = []
+    monkeypatch.setattr(rm, "render", lambda scene, cams, **kw: calls.append((scene.grid, len(cams), cams.width,
+                                                                                cams.height)))
+    lines = []
+    run_bench(quick=quick, rounds=1, out=lines.append)
+    assert len(lines) == 1 + len(CASES) and len(calls) == 2 * len(CASES)  # a warm-up and one round each
+    for i, (case, line) in enumerate(zip(CASES, lines[1:])):
+        grid, views, w, h = calls[2 * i]
+        assert calls[2 * i + 1] == calls[2 * i] and line.split()[0] == case
+        said = re.search(r"(\d+) views at (\d+)x(\d+)\)$", line)
+        assert said and tuple(int(x) for x in said.groups()) == (views, w, h), line
+        g = re.search(r"(\d+)x(\d+) displaced grid", line)
+        assert g is None or tuple(int(x) for x in g.groups()) == (grid, grid), line
+        assert g is not None or case in ("image", "pom"), line
+    # the quick sizes are smaller
+    if quick:
+        assert all(v * w * h <= 16 * 256 * 256 for _, v, w, h in calls)
+
+
 def test_an_out_folder_that_cannot_be_made_is_refused_before_any_work(tmp_path):
     (tmp_path / "afile").write_text("a file, not a folder")
     p = small_scene(tmp_path)

@@ -14,9 +14,16 @@ import time
 
 CASES = {
     "default": "stones, 100x100 displaced grid, normal map, AO, Phong; 16 views at 256x256",
-    "image": "the default case returning the image alone (outputs=(), no label buffers)",
+    "image": "the default case returning the image alone (outputs=(), no label buffers); 16 views at 256x256",
     "pom": "bricks, flat, occlusion parallax, 32 layers; 16 views at 256x256",
     "grid1000": "stones, 1000x1000 displaced grid; 4 views at 512x512",
+}
+#: ``--quick``'s cases, as :data:`CASES` says them (the sizes :func:`_case` gives with ``quick``)
+QUICK_CASES = {
+    "default": "stones, 100x100 displaced grid, normal map, AO, Phong; 4 views at 128x128",
+    "image": "the default case returning the image alone (outputs=(), no label buffers); 4 views at 128x128",
+    "pom": "bricks, flat, occlusion parallax, 32 layers; 4 views at 128x128",
+    "grid1000": "stones, 300x300 displaced grid (quick stand-in for the 1000x1000 one); 2 views at 256x256",
 }
 
 
@@ -95,8 +102,8 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
             times.append(time.perf_counter() - t0)
         med = statistics.median(times)
         results[case] = len(cams) / med
-        out(f"  {case:9s} {results[case]:9.1f} views/s  {1000 * med / len(cams):8.2f} ms/view   ({CASES[case]}"
-            f"{'; quick sizes' if quick else ''})")
+        out(f"  {case:9s} {results[case]:9.1f} views/s  {1000 * med / len(cams):8.2f} ms/view   "
+            f"({(QUICK_CASES if quick else CASES)[case]})")
     return results
 
 
@@ -107,7 +114,9 @@ def add_cli(sub) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--compile", action="store_true", help="time the torch.compile path (after its compilation)")
-    p.add_argument("--quick", action="store_true", help="smaller cases (seconds instead of a minute)")
+    p.add_argument("--quick", action="store_true",
+                   help="smaller cases, seconds instead of a minute (" + "; ".join(f"{k}: {v}" for k, v in QUICK_CASES.items())
+                   + ")")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--case", action="append", choices=list(CASES), help="only these cases (repeatable)")
     p.set_defaults(func=_main)
