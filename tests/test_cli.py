@@ -123,12 +123,14 @@ def test_bench_prints_views_per_second():
     line = [l for l in r.stdout.splitlines() if l.strip().startswith("default")][0]
     assert float(line.split()[1]) > 0 and "views/s" in line
     assert run("bench", "--rounds", "0").returncode == 2
+    r = run("bench", "--views", "0")
+    assert r.returncode == 2 and "--views" in r.stderr
 
 
-@pytest.mark.parametrize("quick", [False, True])
-def test_bench_lines_say_the_sizes_that_were_rendered(monkeypatch, quick):
-    """Each line of ``texrelief bench`` (and ``--quick``) names the views, the image size and,
-    where it names one, the grid of the renders it timed (recorded here, not made)."""
+@pytest.mark.parametrize("quick, views", [(False, None), (True, None), (True, 3)])
+def test_bench_lines_say_the_sizes_that_were_rendered(monkeypatch, quick, views):
+    """Each line of ``texrelief bench`` (and ``--quick``, ``--views N``) names the views, the image
+    size and, where it names one, the grid of the renders it timed (recorded here, not made)."""
     import importlib
     import re
 
@@ -138,18 +140,19 @@ def test_bench_lines_say_the_sizes_that_were_rendered(monkeypatch, quick):
     monkeypatch.setattr(rm, "render", lambda scene, cams, **kw: calls.append((scene.grid, len(cams), cams.width,
                                                                                 cams.height)))
     lines = []
-    run_bench(quick=quick, rounds=1, out=lines.append)
+    run_bench(quick=quick, rounds=1, out=lines.append, views=views)
     assert len(lines) == 1 + len(CASES) and len(calls) == 2 * len(CASES)  # a warm-up and one round each
     for i, (case, line) in enumerate(zip(CASES, lines[1:])):
-        grid, views, w, h = calls[2 * i]
+        grid, n, w, h = calls[2 * i]
         assert calls[2 * i + 1] == calls[2 * i] and line.split()[0] == case
         said = re.search(r"(\d+) views at (\d+)x(\d+)\)$", line)
-        assert said and tuple(int(x) for x in said.groups()) == (views, w, h), line
+        assert said and tuple(int(x) for x in said.groups()) == (n, w, h), line
         g = re.search(r"(\d+)x(\d+) displaced grid", line)
         assert g is None or tuple(int(x) for x in g.groups()) == (grid, grid), line
         assert g is not None or case in ("image", "pom"), line
-    # the quick sizes are smaller
-    if quick:
+    if views:
+        assert {v for _, v, _, _ in calls} == {views}
+    if quick:  # the quick sizes are smaller
         assert all(v * w * h <= 16 * 256 * 256 for _, v, w, h in calls)
 
 

@@ -12,19 +12,27 @@ import statistics
 import subprocess
 import time
 
-CASES = {
-    "default": "stones, 100x100 displaced grid, normal map, AO, Phong; 16 views at 256x256",
-    "image": "the default case returning the image alone (outputs=(), no label buffers); 16 views at 256x256",
-    "pom": "bricks, flat, occlusion parallax, 32 layers; 16 views at 256x256",
-    "grid1000": "stones, 1000x1000 displaced grid; 4 views at 512x512",
+#: the standard cases: what each renders, with ``{grid}``, ``{views}`` and ``{size}`` from :data:`SIZES`
+_WHAT = {
+    "default": "stones, {grid}x{grid} displaced grid, normal map, AO, Phong; {views} views at {size}x{size}",
+    "image": "the default case returning the image alone (outputs=(), no label buffers); {views} views at {size}x{size}",
+    "pom": "bricks, flat, occlusion parallax, 32 layers; {views} views at {size}x{size}",
+    "grid1000": "stones, {grid}x{grid} displaced grid; {views} views at {size}x{size}",
 }
-#: ``--quick``'s cases, as :data:`CASES` says them (the sizes :func:`_case` gives with ``quick``)
-QUICK_CASES = {
-    "default": "stones, 100x100 displaced grid, normal map, AO, Phong; 4 views at 128x128",
-    "image": "the default case returning the image alone (outputs=(), no label buffers); 4 views at 128x128",
-    "pom": "bricks, flat, occlusion parallax, 32 layers; 4 views at 128x128",
-    "grid1000": "stones, 300x300 displaced grid (quick stand-in for the 1000x1000 one); 2 views at 256x256",
+#: (grid, views, image side) of each case, and with ``--quick`` (the fine grid's quick stand-in is 300x300)
+SIZES = {
+    False: {"default": (100, 16, 256), "image": (100, 16, 256), "pom": (100, 16, 256), "grid1000": (1000, 4, 512)},
+    True: {"default": (100, 4, 128), "image": (100, 4, 128), "pom": (100, 4, 128), "grid1000": (300, 2, 256)},
 }
+
+
+def describe(case: str, quick: bool = False, views: int | None = None) -> str:
+    """What ``case`` renders (``quick``: its smaller sizes; ``views``: that many views instead)."""
+    grid, n, size = SIZES[bool(quick)][case]
+    return _WHAT[case].format(grid=grid, views=views or n, size=size)
+
+
+CASES = {c: describe(c) for c in _WHAT}
 
 
 #: the orbit every standard case and benchmark views the scene from (``benchmarks/``, ``texrelief bench``)
@@ -47,25 +55,24 @@ def _commit() -> str:
         return "unknown"
 
 
-def _case(name: str, device, quick: bool):
+def _case(name: str, device, quick: bool, views: int | None = None):
     from .materials import Material
     from .scene import Parallax, Scene
-    size, views = (128, 4) if quick else (256, 16)
+    grid, n, size = SIZES[bool(quick)][name]
     kwargs = {"outputs": ()} if name == "image" else {}
-    if name in ("default", "image"):
-        scene = Scene(material=Material.preset("stones", device=device))
-    elif name == "pom":
-        scene = Scene(material=Material.preset("bricks", device=device), displace=False,
+    if name == "pom":
+        scene = Scene(material=Material.preset("bricks", device=device), displace=False, grid=grid,
                       parallax=Parallax(mode="occlusion", layers=32))
     else:
-        scene = Scene(material=Material.preset("stones", device=device), grid=300 if quick else 1000)
-        size, views = (256, 2) if quick else (512, 4)
-    cams = standard_views(views, size, device)
+        scene = Scene(material=Material.preset("stones", device=device), grid=grid)
+    cams = standard_views(views or n, size, device)
     return scene, cams, kwargs
 
 
-def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, cases=None, out=print) -> dict:
-    """Time each case; returns ``{case: views_per_s}`` and prints a line per case."""
+def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, cases=None, out=print,
+              views: int | None = None) -> dict:
+    """Time each case; returns ``{case: views_per_s}`` and prints a line per case (``views``: views
+    per call instead of each case's own, e.g. a large batch on a GPU)."""
     import torch
 
     from ._checks import TexreliefError, usable_device
@@ -75,6 +82,8 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
         raise TexreliefError(f"--rounds: expected a positive number, got {rounds!r}")
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise TexreliefError(f"--threads: expected a positive number, got {threads!r}")
+    if views is not None and (isinstance(views, bool) or not isinstance(views, int) or views < 1):
+        raise TexreliefError(f"--views: expected a positive number, got {views!r}")
     unknown = [c for c in (cases or []) if c not in CASES]
     if unknown:
         raise TexreliefError(f"--case: unknown case {unknown[0]!r} (expected one of {', '.join(CASES)})")
@@ -91,7 +100,7 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
         f"allocator {'tuned' if is_tuned() else 'default'}")
     results = {}
     for case in cases or list(CASES):
-        scene, cams, kwargs = _case(case, device, quick)
+        scene, cams, kwargs = _case(case, device, quick, views)
         render(scene, cams, compile=compile, **kwargs)  # warm-up (and compilation)
         sync()
         times = []
@@ -103,7 +112,7 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
         med = statistics.median(times)
         results[case] = len(cams) / med
         out(f"  {case:9s} {results[case]:9.1f} views/s  {1000 * med / len(cams):8.2f} ms/view   "
-            f"({(QUICK_CASES if quick else CASES)[case]})")
+            f"({describe(case, quick, views)})")
     return results
 
 
@@ -115,8 +124,10 @@ def add_cli(sub) -> None:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--compile", action="store_true", help="time the torch.compile path (after its compilation)")
     p.add_argument("--quick", action="store_true",
-                   help="smaller cases, seconds instead of a minute (" + "; ".join(f"{k}: {v}" for k, v in QUICK_CASES.items())
+                   help="smaller cases, seconds instead of a minute (" + "; ".join(f"{k}: {describe(k, True)}" for k in CASES)
                    + ")")
+    p.add_argument("--views", type=int, default=None, metavar="N",
+                   help="views per call in every case instead of its own (a GPU wants large batches)")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--case", action="append", choices=list(CASES), help="only these cases (repeatable)")
     p.set_defaults(func=_main)
@@ -124,7 +135,8 @@ def add_cli(sub) -> None:
 
 def _main(args) -> int:
     from .cli import device_from_name
-    run_bench(device_from_name(args.device), args.threads, args.compile, args.quick, args.rounds, args.case)
+    run_bench(device_from_name(args.device), args.threads, args.compile, args.quick, args.rounds, args.case,
+              views=args.views)
     return 0
 
 
