@@ -396,10 +396,11 @@ def test_z_buffers_drawn_ahead_only_where_max_memory_leaves_room(monkeypatch):
         assert torch.equal(getattr(roomy, f), getattr(free, f)), f
 
 
-def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
-    """The views drawn ahead: none eager, with several samples per pixel, on fine grids or where one
-    chunk is all the group would hold; else a multiple of the chunk, at most RASTER_AHEAD_PIXELS
-    pixels."""
+def test_raster_ahead_on_a_cpu_in_whole_chunks():
+    """The views drawn ahead, on a CPU: none with several samples per pixel or on fine grids.
+    Compiled, none where one chunk is all the group would hold; else a multiple of the chunk, at
+    most RASTER_AHEAD_PIXELS pixels. Eager, two chunks where the batch holds at least
+    EAGER_AHEAD_MIN_CHUNKS of them, else none."""
     import dataclasses
 
     from texrelief._compile import compiling
@@ -408,7 +409,9 @@ def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
     cpu = torch.device("cpu")
     for views, size, bs in [(16, 256, 4), (32, 256, 8), (7, 256, 2), (64, 512, 1), (40, 64, 64)]:
         cams = Cameras.orbit(views, width=size, height=size)
-        assert rm._raster_ahead(scene, cams, bs, cpu) == 0  # eager
+        eager = 2 * bs if views >= rm.EAGER_AHEAD_MIN_CHUNKS * bs else 0
+        assert rm._raster_ahead(scene, cams, bs, cpu) == eager
+        assert rm._raster_ahead(dataclasses.replace(scene, samples=4), cams, bs, cpu) == 0
         with compiling(True):
             got = rm._raster_ahead(scene, cams, bs, cpu)
             assert rm._raster_ahead(dataclasses.replace(scene, samples=4), cams, bs, cpu) == 0
@@ -416,6 +419,10 @@ def test_raster_ahead_only_compiled_on_a_cpu_in_whole_chunks():
             assert got % bs == 0 and bs < got <= views and got * size * size <= rm.RASTER_AHEAD_PIXELS
         else:
             assert 2 * bs > min(views, rm.RASTER_AHEAD_PIXELS // (size * size))
+    assert rm._raster_ahead(scene, Cameras.orbit(32, width=256, height=256), 4, cpu) == 8  # eager
+    assert rm._raster_ahead(scene, Cameras.orbit(31, width=256, height=256), 4, cpu) == 0
+    assert rm._raster_ahead(dataclasses.replace(scene, grid=200), Cameras.orbit(32, width=256, height=256), 4,
+                            cpu) == 0  # a fine grid
     with compiling(True):
         assert rm._raster_ahead(scene, Cameras.orbit(16, width=256, height=256), 4, cpu) == 16
         # a fine grid (triangles about a pixel: raster.fine_grid) draws chunk by chunk

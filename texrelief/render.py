@@ -445,21 +445,29 @@ def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, kee
 #: coarse grid are drawn in one call, in blocks as many times larger, then shaded chunk by
 #: chunk: a 4-view chunk's triangles fill one block of the rasterizer, and each block pays ~40
 #: compiled calls (one per size class) of Dynamo's fixed overhead (60-90 us each). The default
-#: scene x0.93 compiled on one thread, x0.87 on two. Eager draws chunk by chunk: grouped by 4
-#: chunks its peak passed 2x the returned buffers (2.4x, for x0.94); by 2 chunks (with the lean
-#: set-up of raster._setup) it was x0.953 on one thread and x0.903 on two, but the peak of a
-#: 16-view batch (glibc's malloc untuned) came out 1.69x or 2.09-2.13x, run by run (5 runs in
-#: 18), against 1.67-1.72x chunk by chunk. Fine grids (few triangles set up, see
-#: raster.fine_grid) draw chunk by chunk too: 4-13% slower in larger blocks
+#: scene x0.93 compiled on one thread, x0.87 on two. Eager, see :data:`EAGER_AHEAD_MIN_CHUNKS`.
+#: Fine grids (few triangles set up, see raster.fine_grid) draw chunk by chunk: 4-13% slower in
+#: larger blocks
 RASTER_AHEAD_PIXELS = 1 << 20
+#: eager on a CPU, a batch of at least this many chunks draws two chunks' z-buffers at a time, in
+#: blocks twice as large (fewer dense candidate calls, each ~130-300 us of per-op overhead). The
+#: default scene on the AMD machine (interleaved in one process): 32 views x0.925 on one thread, 64
+#: views x0.918 on one and x0.974 on two, at a resident peak (glibc's malloc as it is, after a
+#: trimmed heap) of 1.37-1.59x / 1.28-1.33x / 1.49-1.51x the returned buffers + maps, against
+#: 1.30-1.32x / 1.15-1.16x / 1.32-1.34x chunk by chunk. Smaller batches draw chunk by chunk: 16
+#: views gained nothing on one thread (x1.025) and peaked at 1.95-2.13x, 32 views on two threads
+#: (chunks of 8) x0.977 at 1.89-1.96x. Grouped by 4 chunks, the peak passed 2x (2.4x, for x0.94)
+EAGER_AHEAD_MIN_CHUNKS = 8
 
 
 def _raster_ahead(scene: Scene, cameras: Cameras, batch_size: int, device) -> int:
     """Views whose z-buffers :func:`render` draws at once, a multiple of ``batch_size`` (0: each
     chunk draws its own)."""
     h, w = cameras.height, cameras.width
-    if not _compile.compiled_on_cpu(device) or scene.samples != 1 or fine_grid(scene.grid, h, w):
+    if torch.device(device).type != "cpu" or scene.samples != 1 or fine_grid(scene.grid, h, w):
         return 0
+    if not _compile.enabled():
+        return 2 * batch_size if len(cameras) >= EAGER_AHEAD_MIN_CHUNKS * batch_size else 0
     groups = min(len(cameras), RASTER_AHEAD_PIXELS // (h * w)) // batch_size
     return groups * batch_size if groups > 1 else 0
 
