@@ -453,7 +453,7 @@ RASTER_AHEAD_PIXELS = 1 << 20
 #: blocks twice as large (fewer dense candidate calls, each ~130-300 us of per-op overhead). The
 #: default scene on the AMD machine (interleaved in one process): 32 views x0.925 on one thread, 64
 #: views x0.918 on one and x0.974 on two, at a resident peak (glibc's malloc as it is, after a
-#: trimmed heap) of 1.37-1.59x / 1.28-1.33x / 1.49-1.51x the returned buffers + maps, against
+#: trimmed heap) of 1.36-1.66x (12 processes) / 1.28-1.33x / 1.49-1.51x the returned buffers + maps, against
 #: 1.30-1.32x / 1.15-1.16x / 1.32-1.34x chunk by chunk. Smaller batches draw chunk by chunk: 16
 #: views gained nothing on one thread (x1.025) and peaked at 1.95-2.13x, 32 views on two threads
 #: (chunks of 8) x0.977 at 1.89-1.96x. Grouped by 4 chunks, the peak passed 2x (2.4x, for x0.94)
