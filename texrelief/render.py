@@ -340,8 +340,9 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
                 # blocks (~60 MB for 16 views) stay in its heap, and the result then takes part of
                 # them instead of pages of its own. 16 views compiled, one thread, 6 processes
                 # each, after a trimmed heap: resident peak 1.66-1.81x the returned buffers + maps,
-                # against 1.79-2.02x allocated before; what the render holds at once is 1.40x
-                # either way (benchmarks/test_memory_bench.py's live_ratio), the speed the same
+                # against 1.79-2.02x allocated before (19 processes since: 1.66-2.03x, median
+                # 1.73); what the render holds at once is 1.40x either way
+                # (benchmarks/test_memory_bench.py's live_ratio), the speed the same
                 out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
             dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
             part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest, zbuf)
