@@ -98,12 +98,12 @@ def render_path(device, compile: bool, batch_size: int | None) -> dict:
             "torch": torch.__version__, "texrelief": __version__}
 
 
-def _mixed_paths(out, kept: list, path: dict) -> str | None:
-    """A line saying how the complete shards ``kept`` were rendered where that is not ``path``
-    (None when they all were, or when their sidecars, from an earlier texrelief, do not say)."""
+def _mixed_paths(sides: list, path: dict) -> str | None:
+    """A line saying how the complete shards whose sidecars are ``sides`` were rendered where that is
+    not ``path`` (None when they all were, or when their sidecars, from an earlier texrelief, do not say)."""
     other: dict = {}
-    for s in kept:
-        was = (_read_sidecar(os.path.join(out, sidecar_name(s))) or {}).get("rendered")
+    for side in sides:
+        was = side.get("rendered")
         if isinstance(was, dict) and was != path:
             for k in set(was) | set(path):
                 if was.get(k) != path.get(k):
@@ -183,18 +183,18 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
         os.remove(os.path.join(out, MANIFEST))
     mine = lay.mine()
     _remove_stale_tmp(out, mine)
-    todo, done = [], []
+    todo, done = [], []  # (done: the complete shards' sidecars)
     for s in mine:
-        why = _shard_state(out, lay, s, run)
+        why, side = _shard_state(out, lay, s, run)
         if why is None:
-            done.append(s)
+            done.append(side)
         else:
             if why != "missing":
                 log(f"texrelief generate: {shard_name(s)}: {why}; rendering it again")
             todo.append(s)
     kept = len(done)
     path = render_path(device, compile, batch_size)
-    mixed = _mixed_paths(out, done, path) if todo else None
+    mixed = _mixed_paths(done, path) if todo else None
     n_todo = sum(len(lay.samples(s)) for s in todo)
     who = f"process {lay.rank} of {lay.world}: " if lay.world > 1 else ""
     log(f"texrelief generate: {who}{len(mine)} of {lay.num_shards} shards, {kept} complete, "
@@ -247,20 +247,21 @@ def _check_folder(out, lay: Layout, run: str) -> None:
                                  f"--count {lay.count} (made with a larger --count?); use another --out")
 
 
-def _shard_state(out, lay: Layout, s: int, run: str, verify: bool = True) -> str | None:
-    """None when shard ``s`` is complete (its SHA-256 re-checked when ``verify``), else why not."""
+def _shard_state(out, lay: Layout, s: int, run: str, verify: bool = True) -> tuple:
+    """``(None, sidecar)`` when shard ``s`` is complete (its SHA-256 re-checked when ``verify``;
+    ``sidecar``: the dict it was checked against), else ``(why not, None)``."""
     tar = os.path.join(out, shard_name(s))
     if not os.path.exists(tar):
-        return "missing"
+        return "missing", None
     side = _read_sidecar(os.path.join(out, sidecar_name(s)))
     r = lay.samples(s)
     if side is None or side.get("run") != run or side.get("first") != r.start or side.get("count") != len(r):
-        return "no valid sidecar"
+        return "no valid sidecar", None
     if os.path.getsize(tar) != side.get("bytes"):
-        return f"size {os.path.getsize(tar)} bytes, expected {side.get('bytes')}"
+        return f"size {os.path.getsize(tar)} bytes, expected {side.get('bytes')}", None
     if verify and _sha256(tar) != side.get("sha256"):
-        return "checksum mismatch"
-    return None
+        return "checksum mismatch", None
+    return None, side
 
 
 def _sha256(path) -> str:
@@ -431,9 +432,9 @@ def _json_bytes(d) -> bytes:
 def _write_manifest_if_complete(out, lay: Layout, run, spec, compress) -> str | None:
     shards = []
     for s in range(lay.num_shards):
-        if _shard_state(out, lay, s, run, verify=False) is not None:
+        why, side = _shard_state(out, lay, s, run, verify=False)
+        if why is not None:
             return None
-        side = _read_sidecar(os.path.join(out, sidecar_name(s)))
         shards.append({k: side[k] for k in ("file", "first", "count", "bytes", "sha256")})
         if "rendered" in side:  # (a sidecar of an earlier texrelief does not say)
             shards[-1]["rendered"] = side["rendered"]
