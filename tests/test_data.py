@@ -125,15 +125,24 @@ def test_map_dataset_items_and_batches():
     assert b["rgb"].shape == (2, 3, 16, 20) and b["index"].tolist() == [12, 10] and len(b["params"]) == 2
 
 
-def test_dataloader_with_two_workers_yields_each_index_once():
+@pytest.mark.parametrize("context", [None, "forkserver", "spawn"], ids=["fork", "forkserver", "spawn"])
+def test_dataloader_with_two_workers_yields_each_index_once(context):
+    """Each index comes once, and each sample is the one the dataset renders in this process, with
+    workers forked (Linux's default up to Python 3.13) or started by forkserver (Python 3.14's) or
+    spawn (macOS's and Windows'), which get the datasets pickled, not inherited."""
     s = tiny(image={"width": 8, "height": 8}, grid=2)
     ds = RenderDataset(s, length=7)
     dl = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2, collate_fn=collate, shuffle=True,
-                                     generator=torch.Generator().manual_seed(0))
-    seen = [i for b in dl for i in b["index"].tolist()]
-    assert sorted(seen) == list(range(7))
+                                     generator=torch.Generator().manual_seed(0), multiprocessing_context=context)
+    seen = {}
+    for b in dl:
+        for i, rgb in zip(b["index"].tolist(), b["rgb"]):
+            seen.setdefault(i, []).append(rgb)
+    assert sorted(seen) == list(range(7)) and all(len(v) == 1 for v in seen.values())
+    for i in (0, 4):
+        assert torch.equal(seen[i][0], ds[i]["rgb"])
     it = RenderIterableDataset(s, count=9, chunk=2)
-    dl = torch.utils.data.DataLoader(it, batch_size=3, num_workers=2, collate_fn=collate)
+    dl = torch.utils.data.DataLoader(it, batch_size=3, num_workers=2, collate_fn=collate, multiprocessing_context=context)
     got = {}
     for b in dl:
         for i, rgb in zip(b["index"].tolist(), b["rgb"]):
@@ -141,24 +150,6 @@ def test_dataloader_with_two_workers_yields_each_index_once():
             got[i] = rgb
     assert sorted(got) == list(range(9))
     assert torch.equal(got[5], ds[5]["rgb"])  # the same sample whichever dataset or worker renders it
-
-
-@pytest.mark.parametrize("context", ["forkserver", "spawn"])
-def test_dataloader_workers_that_are_not_forked_render_the_same_samples(context):
-    """Workers started by forkserver (Python 3.14's default on Linux) or spawn (the default on macOS
-    and Windows) get the datasets pickled, not inherited: each index comes once, and each sample is
-    the one the dataset renders in this process."""
-    s = tiny(image={"width": 8, "height": 8}, grid=2)
-    ds = RenderDataset(s, length=5)
-    dl = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2, collate_fn=collate, multiprocessing_context=context)
-    got = {i: rgb for b in dl for i, rgb in zip(b["index"].tolist(), b["rgb"])}
-    assert sorted(got) == list(range(5))
-    for i in (0, 4):
-        assert torch.equal(got[i], ds[i]["rgb"])
-    it = RenderIterableDataset(s, count=5, chunk=2)
-    dl = torch.utils.data.DataLoader(it, batch_size=2, num_workers=2, collate_fn=collate, multiprocessing_context=context)
-    got = {i: rgb for b in dl for i, rgb in zip(b["index"].tolist(), b["rgb"])}
-    assert sorted(got) == list(range(5)) and torch.equal(got[3], ds[3]["rgb"])
 
 
 @pytest.mark.parametrize("count, chunk, world", [(9, 2, 2), (10, 3, 3), (1, 4, 2), (12, 1, 5), (0, 2, 2)])
