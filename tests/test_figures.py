@@ -241,6 +241,26 @@ def test_study_small_call_answers_the_question_on_stones_too():
         assert st.value("uv_mean", "stones", m, 90) < 1
 
 
+def test_nested_progress_bars_write_no_cursor_codes_into_a_log():
+    """`texrelief figures` opens the study's bar inside its own. Written to a file (a CI log),
+    tqdm's usual nesting moves the cursor up and back (ESC [ A) around each update: stderr that
+    is not a terminal gets each bar on its own line instead, both bars still shown."""
+    import contextlib
+    import io
+
+    from texrelief._progress import progress_bar
+    err = io.StringIO()  # not a terminal: isatty() is False
+    with contextlib.redirect_stderr(err):
+        outer = progress_bar(total=1, desc="figures", unit="step")
+        parallax_study(elevations=[45], size=32, grid=40, presets=["bricks"], texture_size=64,
+                       modes=["offset"], progress=True)
+        outer.update(1)
+        outer.close()
+    log = err.getvalue()
+    assert "figures" in log and "parallax study" in log and "1/1" in log
+    assert "\x1b" not in log, repr(log)
+
+
 def test_study_rejects_bad_arguments():
     from texrelief import TexreliefError
     with pytest.raises(TexreliefError, match="elevation"):

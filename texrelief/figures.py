@@ -389,8 +389,8 @@ def make_figures(out_dir, size: int = 384, fine_grid: int = 1000, texture_size: 
     steps = [mk.fig04, mk.fig05, mk.fig07, mk.fig08_09, mk.fig11, mk.grazing, mk.fig14]
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=len(steps) + (1 if study else 0), desc="figures", unit="step")
+        from ._progress import progress_bar
+        bar = progress_bar(total=len(steps) + (1 if study else 0), desc="figures", unit="step")
     figs = []
     st = None
     try:

@@ -201,8 +201,8 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
         f"{len(todo)} to render ({n_todo} samples) into {out}")
     if mixed:
         log(f"texrelief generate: note: {mixed}")
-    from tqdm import tqdm
-    bar = tqdm(total=n_todo, unit="sample", disable=not progress, dynamic_ncols=True, smoothing=0.1,
+    from ._progress import progress_bar
+    bar = progress_bar(auto=False, total=n_todo, unit="sample", disable=not progress, dynamic_ncols=True, smoothing=0.1,
                desc=f"rank {lay.rank}" if lay.world > 1 else "generate")
     t0 = time.perf_counter()
     try:

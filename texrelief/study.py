@@ -421,8 +421,8 @@ def parallax_study(elevations=DEFAULT_ELEVATIONS, presets=DEFAULT_PRESETS, modes
     t0 = time.perf_counter()
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=len(presets) * len(elevations), desc="parallax study", unit="view", leave=False)
+        from ._progress import progress_bar
+        bar = progress_bar(total=len(presets) * len(elevations), desc="parallax study", unit="view", leave=False)
     try:
         for p in presets:
             mat = Material.preset(p, size=texture_size, device=device, dtype=dtype)
