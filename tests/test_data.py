@@ -110,6 +110,30 @@ def test_samples_sharing_a_scene_render_together_as_they_do_alone():
             assert torch.allclose(smp[k].float(), alone[k].float(), atol=1e-5), k
 
 
+def test_samples_sharing_a_scene_render_in_one_call_by_default(monkeypatch):
+    """Batching pays on the CPU too (16 views of one scene in one call ~0.8x the time of 16 calls,
+    one thread): by default the samples of a shared scene go to render() together; with
+    batch_size the calls are as given; samples of different scenes are never mixed."""
+    import texrelief.data as D
+    calls = []
+    real = D.render
+
+    def spy(scene, cams, batch_size=None, **kw):
+        calls.append((len(cams), batch_size))
+        return real(scene, cams, batch_size=batch_size, **kw)
+    monkeypatch.setattr(D, "render", spy)
+    shared = tiny(materials=[{"preset": "bricks", "size": 16}], height_scale=0.2,
+                  light={"azimuth": 10, "elevation": 60, "distance": 2, "color": [1, 1, 1]})
+    assert len(render_samples(shared, range(5))) == 5 and calls == [(5, None)]
+    calls.clear()
+    render_samples(shared, range(5), batch_size=2)
+    assert calls == [(5, 2)]
+    calls.clear()
+    apart = tiny(height_scale=[0.1, 0.3])  # a height scale drawn per sample: no two share a scene
+    render_samples(apart, range(3))
+    assert [n for n, _ in calls] == [1, 1, 1]
+
+
 # ----------------------------------------------------------------------------- datasets
 
 def test_map_dataset_items_and_batches():

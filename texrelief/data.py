@@ -159,9 +159,11 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
     """Render samples ``indices`` -> a list of sample dicts (the module docstring), in order.
 
     Consecutive samples that share a scene (material, modes, size, height scale and light) are
-    rendered in one :func:`render` call of ``batch_size`` views at once (default: 1 on the CPU,
-    where it is the fastest per view, and render's own default elsewhere); ``compile`` is
-    render's (the samples then agree with eager ones to ~1e-4, not bit for bit).
+    rendered in one :func:`render` call, ``batch_size`` views at a time (default: render's own
+    chunks, as many views as fit its memory budget; on the CPU 16 samples of one scene rendered
+    together take ~0.8x the time of 16 one at a time on one thread, ~0.6x on two). The samples
+    agree with those rendered one at a time to float rounding. ``compile`` is render's (the
+    samples then agree with eager ones to ~1e-4, not bit for bit).
 
     Example:
         >>> spec = spec_from_dict({"grid": 4, "image": {"width": 16, "height": 12}})
@@ -169,8 +171,6 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
         torch.Size([3, 12, 16])
     """
     device = torch.device(device or "cpu")
-    if batch_size is None and device.type == "cpu":
-        batch_size = 1
     params = [draw(spec, i) for i in indices]
     out = []
     i = 0
