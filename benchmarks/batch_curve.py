@@ -159,6 +159,10 @@ def main():
             import matplotlib  # noqa: F401 - checked before the renders, not after
         except ModuleNotFoundError:
             sys.exit("batch_curve.py: --out needs matplotlib (pip install 'texrelief[plots]')")
+    for flag, path in (("--out", args.out), ("--json", args.json)):  # checked before the renders, not after
+        folder = os.path.dirname(os.path.abspath(path)) if path else None
+        if folder and not (os.path.isdir(folder) and os.access(folder, os.W_OK)):
+            sys.exit(f"batch_curve.py: {flag} {path}: folder {folder} does not exist or is not writable")
     tune_allocator_unless_disabled()  # as the benchmarks do
     results = {}
     for compile_ in (False,) if args.no_compile else (False, True):
@@ -173,8 +177,9 @@ def main():
     title = (f"default scene, 256x256, every buffer; {cpu_name()} ({os.cpu_count()} cores), torch "
              f"{torch.__version__}, commit {_commit()}")
     if args.json:
-        with open(args.json, "w") as f:
+        with open(args.json + ".tmp", "w") as f:
             json.dump({"title": title, "results": results}, f, indent=2)
+        os.replace(args.json + ".tmp", args.json)
     if args.out:
         plot(results, args.out, title)
         print(f"wrote {args.out}")
