@@ -118,7 +118,7 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     vectorise along the innermost dimension only; elementwise ops keep that layout).
     """
     b, h, w = len(cams), cams.height, cams.width
-    dt = hf.y.dtype
+    dt = hf.dtype
     # a 1-D nonzero of bytes (about half the cost of the 3-D nonzero of bools), then view, row, column
     index = (zbuf != EMPTY).view(torch.uint8).nonzero()[:, 0]
     view = index // (h * w)
@@ -135,10 +135,16 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     dx, dy = cams.pixel_offset
     # the two halves of the keys: triangle id and the rasterizer's depth bits
     tid, zbits = key & 0xFFFFFFFF, key >> 32
-    if _compile.int32_on_cpu(zbuf.device, zbuf.numel(), hf.y.numel(), 2 * hf.n * hf.n):  # compiled, CPU: int32
+    yc = None
+    if hf.lazy:  # no stored heights: sampled at the drawn triangles' corners (v00, v01, v10, v11)
+        q = tid >> 1
+        i = q // hf.n
+        yc = hf.corners(i, q - i * hf.n, counts)
+    if _compile.int32_on_cpu(zbuf.device, zbuf.numel(), hf.num_vertices, 2 * hf.n * hf.n):  # compiled, CPU: int32
         index, view, tid, zbits = (x.to(torch.int32) for x in (index, view, tid, zbits))
-    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, tid, zbits, view, pv, hf.y.reshape(-1), vn, hf.n,
-                                                    hf.y.shape[0] > 1, h, w, float(dx), float(dy), derivatives)
+    yf = None if hf.lazy else hf.y.reshape(-1)
+    tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, tid, zbits, view, pv, yf, vn, hf.n,
+                                                    hf.views > 1, h, w, float(dx), float(dy), derivatives, yc)
     index, view, tid = index.long(), view.long(), tid.long()
     # A pixel whose ray lies in its triangle's plane (the eye exactly on the surface, the triangle seen
     # edge-on) has no intersection: the plane solve gives t = 0, the eye itself, where the rasterizer's
@@ -154,15 +160,16 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
 
 @maybe_compiled
 def _surface(index, tid, zbits, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
-             dx: float = 0.0, dy: float = 0.0, derivatives: bool = False):
+             dx: float = 0.0, dy: float = 0.0, derivatives: bool = False, yc=None):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring).
 
     ``index, view (N,)``: the pixels' flat index into ``(B, H, W)`` and their view; ``tid, zbits
     (N,)``: the halves of their z-buffer keys, triangle id and float32 depth bits (int64 all, or
     int32 all). ``pv (12, N)``: per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2)
-    and forward.
+    and forward. Heights: gathered from ``yf``, the flat lattice(s), or (``yf`` None, a lazy
+    heightfield) given, ``yc (4, N)``, at the quad's corners v00, v01, v10, v11.
     """
-    dt = yf.dtype
+    dt = pv.dtype
     p_in_view = index - view * (h * w)
     r = floordiv(p_in_view, w)  # (compiled: through float64, see raster.floordiv)
     c = p_in_view - r * w
@@ -170,6 +177,12 @@ def _surface(index, tid, zbits, view, pv, yf, vn, n: int, per_view: bool, h: int
     ex, ey, ez = pv[0], pv[1], pv[2]
     # pixel ray, of unit length along the view axis
     ray = [pv[9 + k] + xn * pv[3 + k] + yn * pv[6 + k] for k in range(3)]
+    # eager, each temporary is freed once used: a large view's pixels make this pass the render's
+    # peak (the 10000x10000 grid's 112k drawn pixels, ~330 bytes each with every one kept: 37 MB,
+    # 28 freed so). Compiled, not: the dels made the compiled pass 1.9x slower
+    eager = not torch.compiler.is_compiling()
+    if eager:
+        del p_in_view, r, c, xn, yn
     q = tid >> 1
     odd = tid & 1
     half1 = odd.to(dt)  # 1.0 on the second triangle of the quad: selects with lerp (torch.where is ~10x slower)
@@ -178,22 +191,33 @@ def _surface(index, tid, zbits, view, pv, yf, vn, n: int, per_view: bool, h: int
     base = i * (n + 1) + j
     if per_view:
         base = base + view * ((n + 1) * (n + 1))
-    y00, y01 = yf.index_select(0, base), yf.index_select(0, base + 1)
-    y10, y11 = yf.index_select(0, base + (n + 1)), yf.index_select(0, base + (n + 2))
+    if yc is not None:
+        y00, y01, y10, y11 = yc[0], yc[1], yc[2], yc[3]
+    else:
+        y00, y01 = yf.index_select(0, base), yf.index_select(0, base + 1)
+        y10, y11 = yf.index_select(0, base + (n + 1)), yf.index_select(0, base + (n + 2))
     d = 2.0 / n
     x0 = j.to(dt) * d - 1
     z0 = i.to(dt) * d - 1
+    if eager:
+        del q, i, j
     # upward plane normal of triangle (v00, v01, v10) or (v01, v11, v10), and one of its corners
     nx = torch.lerp(y00 - y01, y10 - y11, half1) * d
     nz = torch.lerp(y00 - y10, y01 - y11, half1) * d
     px = x0 + half1 * d
     py = torch.lerp(y00, y01, half1)
+    if eager:
+        del y00, y01, y10, y11
     num = (px - ex) * nx + (py - ey) * (d * d) + (z0 - ez) * nz
+    if eager:
+        del px, py
     den = ray[0] * nx + ray[1] * (d * d) + ray[2] * nz
     ok = (den.abs() > 1e-30).to(dt)
     den_s = torch.lerp(torch.ones_like(den), den, ok)
     zdepth = zbits.to(torch.int32).view(torch.float32).to(dt)  # the rasterizer's depth (edge-on fallback)
     t = torch.lerp(zdepth, num / den_s, ok)
+    if eager:
+        del zdepth, num, den, ok
     p = [ex + t * ray[0], ey + t * ray[1], ez + t * ray[2]]
     pos = stack_last(p)
     uv = stack_last([(p[0] + 1) * 0.5, (1 - p[2]) * 0.5])

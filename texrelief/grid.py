@@ -6,7 +6,10 @@ z = -1 + 2 i / n, uv = (j / n, 1 - i / n). Quad (i, j) is split along its
 diagonal from (x1, z0) to (x0, z1): triangle ``2 q`` is (v00, v01, v10) and
 triangle ``2 q + 1`` is (v01, v11, v10), q = i n + j. The grid is never stored
 as a mesh: positions are derived from the lattice of heights on demand, so a
-10000 x 10000 grid costs one float per vertex.
+grid costs one float per vertex -- and a huge one (over :data:`LAZY_VERTICES`
+vertices) none: its heights are sampled from the height map where they are
+needed, a block of rows at a time for the rasterizer and at the drawn
+triangles' corners for the surface pass (bit-identical to the stored ones).
 """
 from __future__ import annotations
 
@@ -17,6 +20,12 @@ import torch
 from .sampling import PaddedMap, sample
 
 
+#: grids with more lattice vertices than this (4096 x 4096 quads and up: 64 MiB of float32
+#: heights) keep no heights (:func:`make_heightfield` with ``lazy``): the 10000 x 10000 grid's
+#: 381 MiB were most of its render's peak, against ~50 MiB for everything else
+LAZY_VERTICES = 1 << 24
+
+
 @dataclass(frozen=True)
 class Heightfield:
     """A displaced (or flat) grid.
@@ -24,11 +33,43 @@ class Heightfield:
     Attributes:
         n: quads per side.
         y: ``(M, n + 1, n + 1)`` world height of each lattice vertex
-           (``height_scale * h(u, v)``, or zeros for flat geometry).
+           (``height_scale * h(u, v)``, or zeros for flat geometry); None for a lazy
+           heightfield, whose heights are sampled when asked for (:meth:`rows`,
+           :meth:`at`) from
+        source: the padded height map ``(M, 1, h, w)`` (None: flat), times
+        scale: the height scale, in
+        dtype, device: the heights' dtype and device.
     """
 
     n: int
-    y: torch.Tensor
+    y: torch.Tensor | None
+    source: PaddedMap | None = None
+    scale: float = 0.0
+    dtype: torch.dtype | None = None
+    device: torch.device | None = None
+
+    def __post_init__(self):
+        if self.y is not None:
+            object.__setattr__(self, "dtype", self.y.dtype)
+            object.__setattr__(self, "device", self.y.device)
+        elif self.dtype is None or self.device is None:
+            raise ValueError("Heightfield: a lazy heightfield (y None) needs its dtype and device")
+
+    @property
+    def lazy(self) -> bool:
+        return self.y is None
+
+    @property
+    def views(self) -> int:
+        """M: 1 (shared by every view) or one heightfield per view."""
+        if self.y is not None:
+            return self.y.shape[0]
+        return 1 if self.source is None else self.source.data.shape[0]
+
+    @property
+    def num_vertices(self) -> int:
+        """Lattice vertices of all M heightfields, stored or not."""
+        return self.views * (self.n + 1) ** 2
 
     @property
     def num_triangles(self) -> int:
@@ -36,11 +77,71 @@ class Heightfield:
 
     @property
     def flat(self) -> bool:
+        if self.y is None:
+            return self.source is None or self.scale == 0
         return bool((self.y == 0).all())
 
     def xz(self, idx: torch.Tensor) -> torch.Tensor:
         """World x (from column j) or z (from row i) of lattice indices."""
-        return idx.to(self.y.dtype) * (2.0 / self.n) - 1.0
+        return idx.to(self.dtype) * (2.0 / self.n) - 1.0
+
+    def of_views(self, sl: slice) -> "Heightfield":
+        """The heightfield of the views ``sl`` (itself where one is shared by every view)."""
+        if self.views == 1:
+            return self
+        if self.y is not None:
+            return Heightfield(self.n, self.y[sl])
+        src = PaddedMap(self.source.data[sl], self.source.h, self.source.w)
+        return Heightfield(self.n, None, src, self.scale, self.dtype, self.device)
+
+    def rows(self, r0: int, r1: int) -> torch.Tensor:
+        """Heights ``(M, r1 - r0, n + 1)`` of lattice rows ``r0 .. r1 - 1``."""
+        if self.y is not None:
+            return self.y[:, r0:r1]
+        if self.source is None or self.scale == 0:
+            return torch.zeros(self.views, r1 - r0, self.n + 1, device=self.device, dtype=self.dtype)
+        uv = lattice_uv(self.n, slice(r0, r1), self.device, self.dtype)[None].expand(self.views, -1, -1, -1)
+        return sample(self.source, uv)[..., 0] * self.scale
+
+    def corners(self, i: torch.Tensor, j: torch.Tensor, counts: list | None = None) -> torch.Tensor:
+        """Heights ``(4, N)`` of the corners v00, v01, v10, v11 of quads ``(i, j)`` (``counts``:
+        see :meth:`at`), sampled four to a quad in one pass (a lazy heightfield's surface pass)."""
+        if self.y is not None or self.source is None or self.scale == 0:
+            return torch.stack([self.at(i + di, j + dj, counts) for di, dj in ((0, 0), (0, 1), (1, 0), (1, 1))])
+        fi, fj = i.to(self.dtype), j.to(self.dtype)  # (integers: exact, and so are fi + 1, fj + 1)
+        u0, u1 = fj / self.n, (fj + 1) / self.n  # lattice_uv's arithmetic: u = j / n, v = 1 - i / n
+        v0, v1 = 1.0 - fi / self.n, 1.0 - (fi + 1) / self.n
+        uv = torch.stack([torch.stack([u0, u1, u0, u1], 1), torch.stack([v0, v0, v1, v1], 1)], -1)  # (N, 4, 2)
+        del fi, fj, u0, u1, v0, v1
+        return self._sampled(uv.view(-1, 2), [4 * c for c in counts] if counts is not None else None).view(-1, 4).t()
+
+    def _sampled(self, uv: torch.Tensor, counts: list | None) -> torch.Tensor:
+        """``scale * h`` at points ``uv (N, 2)`` sorted by view (``counts``) when M > 1."""
+        if self.views == 1:
+            return sample(self.source, uv[None, None])[0, 0, :, 0] * self.scale
+        parts, k = [], 0
+        for v, c in enumerate(counts):
+            src = PaddedMap(self.source.data[v:v + 1], self.source.h, self.source.w)
+            parts.append(sample(src, uv[None, None, k:k + c])[0, 0, :, 0])
+            k += c
+        return torch.cat(parts) * self.scale
+
+    def at(self, i: torch.Tensor, j: torch.Tensor, counts: list | None = None) -> torch.Tensor:
+        """Heights ``(N,)`` of lattice vertices ``(i, j)`` (integer tensors ``(N,)``). With M
+        heightfields, the vertices are sorted by view, ``counts`` of each (as a chunk's drawn
+        pixels are). Sampled as :meth:`rows` samples them: the same values."""
+        if self.y is not None:
+            flat = self.y.reshape(-1)
+            idx = i.long() * (self.n + 1) + j.long()
+            if self.views > 1:
+                view = torch.repeat_interleave(torch.arange(self.views, device=idx.device),
+                                               torch.tensor(counts, device=idx.device), output_size=idx.numel())
+                idx = idx + view * (self.n + 1) ** 2
+            return flat.index_select(0, idx)
+        if self.source is None or self.scale == 0:
+            return torch.zeros(i.shape[0], device=self.device, dtype=self.dtype)
+        # lattice_uv's arithmetic: u = j / n, v = 1 - i / n
+        return self._sampled(torch.stack([j.to(self.dtype) / self.n, 1.0 - i.to(self.dtype) / self.n], -1), counts)
 
 
 def lattice_uv(n: int, rows: slice | None = None, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -54,13 +155,27 @@ def lattice_uv(n: int, rows: slice | None = None, device=None, dtype=torch.float
     return torch.stack([u, v], -1)
 
 
+#: lattice vertices sampled at once by :func:`make_heightfield` (a block's uv and samples: ~12
+#: bytes each). Blocks of 1024 rows made the 10000x10000 grid's heightfield cost ~160 MiB of
+#: temporaries besides its own 381 MiB; grids up to 1000x1000 are one block either way
+VERTICES_PER_BLOCK = 1 << 20
+
+
 def make_heightfield(n: int, height: PaddedMap | None, height_scale: float,
-                     device=None, dtype=torch.float32, rows_per_block: int = 1024) -> Heightfield:
+                     device=None, dtype=torch.float32, rows_per_block: int | None = None,
+                     lazy: bool = False) -> Heightfield:
     """Displace the lattice by ``height_scale * h`` sampled bilinearly with repeat.
 
     ``height`` None (or a scale of 0) gives flat geometry. The lattice is built in
-    blocks of rows so that a huge grid never holds more than one block of uv.
+    blocks of rows (default: :data:`VERTICES_PER_BLOCK` vertices) so that a huge grid
+    never holds more than one block of uv. With ``lazy``, no heights are stored: they
+    are sampled where they are used (see :class:`Heightfield`), with the same values.
     """
+    if lazy:
+        return Heightfield(n, None, height if height_scale != 0 else None, float(height_scale),
+                           dtype, torch.device(device) if device is not None else torch.device("cpu"))
+    if rows_per_block is None:
+        rows_per_block = max(1, VERTICES_PER_BLOCK // (n + 1))
     m = 1 if height is None else height.data.shape[0]
     y = torch.zeros(m, n + 1, n + 1, device=device, dtype=dtype)
     if height is None or height_scale == 0:
@@ -78,6 +193,8 @@ def vertex_normals(hf: Heightfield) -> torch.Tensor:
     Each is the normalised sum of the (unnormalised, so area-weighted) upward
     normals of the triangles around the vertex.
     """
+    if hf.y is None:
+        raise ValueError("vertex_normals(): a lazy heightfield keeps no heights (make_heightfield(lazy=False))")
     y = hf.y
     d = 2.0 / hf.n
     y00, y01, y10, y11 = y[:, :-1, :-1], y[:, :-1, 1:], y[:, 1:, :-1], y[:, 1:, 1:]
@@ -123,10 +240,10 @@ def lattice_block(hf: Heightfield, mats: torch.Tensor, r0: int, r1: int):
     columns ``(n+1,)``, z of the rows ``(R+1,)``, heights ``(M, R+1, n+1)`` and the x, y, w rows
     of the matrices ``(B, 3, 4)``."""
     n = hf.n
-    dev = hf.y.device
+    dev = hf.device
     x = hf.xz(torch.arange(n + 1, device=dev))
     z = hf.xz(torch.arange(r0, r1 + 1, device=dev))
-    return x, z, hf.y[:, r0:r1 + 1], mats[:, [0, 1, 3], :].to(hf.y.dtype)
+    return x, z, hf.rows(r0, r1 + 1), mats[:, [0, 1, 3], :].to(hf.dtype)
 
 
 def lattice_clip_planar(x, z, y, rows) -> torch.Tensor:

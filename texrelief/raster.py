@@ -595,21 +595,21 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     quad-views (default: see :data:`QUADS_PER_BLOCK`).
     """
     b, h, w = len(cameras), cameras.height, cameras.width
-    triangles_per_block = triangles_per_block or _triangles_per_block(hf.y.device)
-    mats = cameras.full_matrix().to(hf.y.dtype)
+    triangles_per_block = triangles_per_block or _triangles_per_block(hf.device)
+    mats = cameras.full_matrix().to(hf.dtype)
     if zbuf is None:
-        zbuf = new_zbuffer(b, h, w, hf.y.device)
+        zbuf = new_zbuffer(b, h, w, hf.device)
     n = hf.n
-    max_rows = max(1, (quads_per_block or _quads_per_block(hf.y.device)) // max(1, n * b))
+    max_rows = max(1, (quads_per_block or _quads_per_block(hf.device)) // max(1, n * b))
     rows = max(1, min(max_rows, triangles_per_block // max(1, 2 * n * b)))
     pretest = fine_grid(n, h, w)
-    lut = _class_table(hf.y.device)  # (an argument of the compiled calls: a cache lookup in them would be a guard)
+    lut = _class_table(hf.device)  # (an argument of the compiled calls: a cache lookup in them would be a guard)
     # compiled on the CPU the index arithmetic runs in int32, so does the set-up's integer record
-    small = _compile.int32_on_cpu(hf.y.device, b * h * w, 2 * b * n * n, b * (n + 1) * (n + 1))
+    small = _compile.int32_on_cpu(hf.device, b * h * w, 2 * b * n * n, b * (n + 1) * (n + 1))
     # compiled on the CPU, where most triangles are set up (no pre-test), the set-up gathers their
     # corners from a vertex-major copy of the records (default scene 3% faster; fine grids, which
     # set up a few percent of their triangles, 12% slower with it: the copy costs more)
-    vertex_major = not pretest and _compile.compiled_on_cpu(hf.y.device)
+    vertex_major = not pretest and _compile.compiled_on_cpu(hf.device)
     r1 = 0
     while r1 < n:
         r0, r1 = r1, min(n, r1 + rows)

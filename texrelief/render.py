@@ -15,7 +15,7 @@ from ._checks import TexreliefError, usable_device
 from ._compile import compiling
 from .cameras import Cameras
 from .gbuffer import GBuffer, Surface, grid_surface, per_pixel
-from .grid import Heightfield, make_heightfield, vertex_normals
+from .grid import LAZY_VERTICES, Heightfield, make_heightfield, vertex_normals
 from .parallax import inside_unit_square, parallax_uv, tangent_view
 from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
 from .raster import _quads_per_block, _triangles_per_block, fine_grid, rasterize_grid
@@ -69,6 +69,15 @@ def available_memory(device) -> int:
     return 8 << 30
 
 
+def lazy_heights(scene: Scene) -> bool:
+    """Whether a render of ``scene`` keeps no heightfield (see :class:`~texrelief.grid.Heightfield`):
+    its heights (one lattice per map of a batched material) would be more than
+    :data:`~texrelief.grid.LAZY_VERTICES` floats, and it has no geometry normals (which need every
+    vertex's neighbours)."""
+    mat = scene.material
+    return (scene.grid + 1) ** 2 * mat.batch_size > LAZY_VERTICES and scene.normal != "geometry"
+
+
 def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32, outputs=None) -> dict:
     """Bytes a render needs: ``outputs`` (all views; of the buffers named in ``outputs``, as
     :func:`render` takes it), ``maps_and_grid``, ``chunk`` (one chunk in flight) and their ``total``."""
@@ -81,6 +90,8 @@ def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch
     lattice = (scene.grid + 1) ** 2 * fb * (mat.batch_size if scene.displaced else 1)
     if scene.normal == "geometry" and scene.displaced:
         lattice *= 4
+    elif lazy_heights(scene):  # no heights kept; a block of rows at a time is in the chunk's fixed bytes
+        lattice = 0
     out_bytes = b * hw * (floats * fb + 1)
     samples = scene.samples
     chunk = min(batch_size, b) * hw * fb * (_WORK_FLOATS + (2 * floats if samples > 1 else 0)) + _FIXED_BYTES
@@ -227,17 +238,20 @@ class _Prepared:
         displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given
         geometry = displaced and scene.normal == "geometry"
 
+        # a huge grid keeps no heights: they are sampled where used (see grid.Heightfield)
+        lazy = lazy_heights(scene)
+
         def heightfield():
-            hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype)
+            hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype,
+                                  lazy=lazy)
             return hf, (vertex_normals(hf) if geometry else None)
-        hf_key = ("heightfield", scene.grid, displaced, geometry, float(scene.height_scale)) \
+        hf_key = ("heightfield", scene.grid, displaced, geometry, float(scene.height_scale), lazy) \
             if not isinstance(scene.height_scale, torch.Tensor) and (scene.grid + 1) ** 2 <= HEIGHTFIELD_KEPT else None
         self.hf, self.vnormals = heightfield() if hf_key is None else mat._cached(hf_key, ("height",), heightfield)
 
     def heightfield(self, sl: slice) -> Heightfield:
         """The heightfield of the views ``sl`` (itself where one is shared by every view)."""
-        hf = self.hf
-        return Heightfield(hf.n, hf.y[sl]) if hf.y.shape[0] > 1 else hf
+        return self.hf.of_views(sl)
 
 
 def _take(pm, sl: slice):
@@ -484,7 +498,7 @@ def _rasterize_views(prep: _Prepared, cams: Cameras, sl: slice, chunks: int) -> 
     """The z-buffer of the views ``sl`` (``chunks`` render chunks), the grid in blocks as large
     (in triangles and quads per view) as one chunk's."""
     hf = prep.heightfield(sl)
-    dev = hf.y.device
+    dev = hf.device
     return rasterize_grid(hf, cams, triangles_per_block=chunks * _triangles_per_block(dev),
                           quads_per_block=chunks * _quads_per_block(dev))
 

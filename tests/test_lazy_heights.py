@@ -1,0 +1,109 @@
+"""Huge grids keep no heightfield: their heights are sampled from the height map where they are
+used (``grid.Heightfield`` with ``y`` None), a block of rows at a time for the rasterizer and at the
+drawn triangles' corners for the surface pass. The values are the stored ones, bit for bit, so a
+lazy render is the stored render exactly; and the memory estimate no longer counts the lattice."""
+import sys
+
+import pytest
+import torch
+
+from texrelief import Cameras, Material, Parallax, Scene, render
+from texrelief.grid import LAZY_VERTICES, Heightfield, make_heightfield
+from texrelief.materials import stack
+from texrelief.render import estimate_memory, lazy_heights
+from texrelief.sampling import prepare
+
+BUFFERS = ("rgb", "mask", "depth", "normal", "uv", "position")
+RENDER = sys.modules["texrelief.render"]  # (texrelief.render, the attribute, is the function)
+
+
+def both_ways(monkeypatch, scene, cams, **kw):
+    """(stored, lazy) renders of ``scene``: the lazy limit moved below and above the grid."""
+    monkeypatch.setattr(RENDER, "LAZY_VERTICES", 1 << 62)
+    stored = render(scene, cams, **kw)
+    monkeypatch.setattr(RENDER, "LAZY_VERTICES", 0)
+    assert lazy_heights(scene) == (scene.normal != "geometry")
+    lazy = render(scene, cams, **kw)
+    return stored, lazy
+
+
+def cams_around(size=72, n=4, device=None):
+    return Cameras.look_at([(0.3, 1.6, 1.9), (-1.8, 0.7, 0.4), (0.1, 2.4, 0.05), (1.2, 0.35, -1.5)][:n], (0, 0, 0),
+                           fov_y=55, width=size, height=size - 8, device=device)
+
+
+@pytest.mark.parametrize("case", ["displaced", "relief", "flat", "per-view maps", "float64", "one view a chunk",
+                                  "fine grid"])
+def test_a_lazy_render_is_the_stored_render_bit_for_bit(monkeypatch, case, device):
+    stones, bricks = Material.preset("stones", size=64), Material.preset("bricks", size=64)
+    scene, kw = Scene(material=stones, grid=45), {}
+    if case == "relief":
+        scene = Scene(material=bricks, grid=30, parallax=Parallax(mode="relief", layers=16))
+    elif case == "flat":
+        scene = Scene(material=stones, grid=20, displace=False)
+    elif case == "per-view maps":
+        scene = Scene(material=stack([stones, bricks, bricks, stones]), grid=25)
+    elif case == "float64":
+        kw = {"dtype": torch.float64}
+    elif case == "one view a chunk":
+        kw = {"batch_size": 1}
+    elif case == "fine grid":  # most quads hold no pixel centre: the pre-tested, compacted path
+        scene = Scene(material=stones, grid=900)
+    a, b = both_ways(monkeypatch, scene, cams_around(device=device), device=device, **kw)
+    assert int(a.mask.sum()) > 1000
+    for k in BUFFERS:
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
+
+
+def test_geometry_normals_keep_the_heightfield(monkeypatch):
+    """Vertex normals need every vertex's neighbours: such a scene is never lazy (and renders as before)."""
+    scene = Scene(material=Material.preset("stones", size=64), grid=30, normal="geometry")
+    a, b = both_ways(monkeypatch, scene, cams_around(n=2))
+    assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in BUFFERS)
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_lazy_rows_and_corners_are_the_stored_heights(m):
+    """Heightfield.rows / at / corners of a lazy heightfield against the stored lattice, over
+    blocks of any size and scattered vertices (m per-view maps: vertices sorted by view)."""
+    g = torch.Generator().manual_seed(5)
+    n = 97
+    pm = prepare(torch.rand(m, 1, 24, 40, generator=g))
+    stored = make_heightfield(n, pm, 0.3)
+    lazy = make_heightfield(n, pm, 0.3, lazy=True)
+    assert lazy.lazy and not stored.lazy and lazy.views == stored.views == m
+    assert lazy.num_vertices == stored.y.numel() and not lazy.flat
+    for r0, r1 in ((0, 1), (0, n + 1), (13, 14), (40, 77)):
+        assert torch.equal(lazy.rows(r0, r1), stored.rows(r0, r1)), (r0, r1)
+    counts = [int(c) for c in torch.randint(50, 300, (m,), generator=g)]
+    i, j = torch.randint(0, n, (sum(counts),), generator=g), torch.randint(0, n, (sum(counts),), generator=g)
+    view = torch.repeat_interleave(torch.arange(m), torch.tensor(counts))
+    want = stored.y[view, i, j]
+    assert torch.equal(lazy.at(i, j, counts), want) and torch.equal(stored.at(i, j, counts), want)
+    corners = torch.stack([stored.y[view, i + di, j + dj] for di, dj in ((0, 0), (0, 1), (1, 0), (1, 1))])
+    assert torch.equal(lazy.corners(i, j, counts), corners)
+    assert torch.equal(stored.corners(i, j, counts), corners)
+    sub = lazy.of_views(slice(1, m)) if m > 1 else lazy
+    assert torch.equal(sub.rows(0, n + 1), stored.y[1:] if m > 1 else stored.y)
+
+
+def test_flat_lazy_heightfield_is_zeros():
+    hf = make_heightfield(50, None, 0.2, lazy=True)
+    assert hf.lazy and hf.flat and hf.views == 1
+    assert torch.equal(hf.rows(3, 9), torch.zeros(1, 6, 51))
+    assert torch.equal(hf.corners(torch.tensor([0, 7]), torch.tensor([2, 49])), torch.zeros(4, 2))
+    with pytest.raises(ValueError, match="dtype and device"):
+        Heightfield(4, None)
+
+
+def test_which_grids_are_lazy_and_what_the_estimate_counts():
+    mat = Material.preset("stones", size=32)
+    side = int((LAZY_VERTICES) ** 0.5)  # (side)^2 <= LAZY_VERTICES < (side + 1)^2
+    kept, huge = Scene(material=mat, grid=side - 1), Scene(material=mat, grid=side)
+    assert not lazy_heights(kept) and lazy_heights(huge)
+    assert not lazy_heights(Scene(material=mat, grid=side, normal="geometry"))
+    assert lazy_heights(Scene(material=stack([mat, mat]), grid=side - 1))  # two lattices: over the limit
+    cams = Cameras.orbit(1, width=64, height=64)
+    kept_est, huge_est = estimate_memory(kept, cams, 1), estimate_memory(huge, cams, 1)
+    # the same maps; the stored lattice (side^2 float32 heights) counted, the lazy one not at all
+    assert kept_est["maps_and_grid"] == huge_est["maps_and_grid"] + side ** 2 * 4
