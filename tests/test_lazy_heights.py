@@ -107,3 +107,13 @@ def test_which_grids_are_lazy_and_what_the_estimate_counts():
     kept_est, huge_est = estimate_memory(kept, cams, 1), estimate_memory(huge, cams, 1)
     # the same maps; the stored lattice (side^2 float32 heights) counted, the lazy one not at all
     assert kept_est["maps_and_grid"] == huge_est["maps_and_grid"] + side ** 2 * 4
+
+
+def test_a_compiled_lazy_render_is_the_compiled_stored_render(monkeypatch):
+    """Compiled, the surface pass takes the corners' heights as an argument (``yc``) instead of
+    gathering them: the same pixels and values as the compiled render of the stored heights."""
+    scene = Scene(material=Material.preset("stones", size=64), grid=40)
+    a, b = both_ways(monkeypatch, scene, cams_around(size=48, n=2), compile=True)
+    assert int(a.mask.sum()) > 500
+    for k in BUFFERS:
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
