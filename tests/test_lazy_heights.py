@@ -22,7 +22,7 @@ def both_ways(monkeypatch, scene, cams, **kw):
     monkeypatch.setattr(RENDER, "LAZY_VERTICES", 1 << 62)
     stored = render(scene, cams, **kw)
     monkeypatch.setattr(RENDER, "LAZY_VERTICES", 0)
-    assert lazy_heights(scene) == (scene.normal != "geometry")
+    assert lazy_heights(scene)
     lazy = render(scene, cams, **kw)
     return stored, lazy
 
@@ -55,11 +55,37 @@ def test_a_lazy_render_is_the_stored_render_bit_for_bit(monkeypatch, case, devic
         assert torch.equal(getattr(a, k), getattr(b, k)), k
 
 
-def test_geometry_normals_keep_the_heightfield(monkeypatch):
-    """Vertex normals need every vertex's neighbours: such a scene is never lazy (and renders as before)."""
-    scene = Scene(material=Material.preset("stones", size=64), grid=30, normal="geometry")
-    a, b = both_ways(monkeypatch, scene, cams_around(n=2))
-    assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in BUFFERS)
+@pytest.mark.parametrize("maps", [1, 2])
+def test_lazy_geometry_normals_are_the_stored_vertex_normals(monkeypatch, maps, device):
+    """normal: geometry on a lazy grid: no vertex normals stored either; the surface pass computes
+    them at the drawn corners from the 4 x 4 heights around each quad: the same image, bit for bit,
+    grid borders included (the views see the whole grid; one view a chunk, the pieces by view)."""
+    stones = Material.preset("stones", size=64)
+    mat = stones if maps == 1 else stack([stones, Material.preset("bricks", size=64)])
+    scene = Scene(material=mat, grid=30, normal="geometry")
+    a, b = both_ways(monkeypatch, scene, cams_around(n=2, device=device), device=device, batch_size=1)
+    assert int(a.mask.sum()) > 1000
+    for k in BUFFERS:
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
+
+
+def test_corner_normals_are_vertex_normals_at_the_borders_too():
+    """Heightfield.corner_normals (lazy and stored) against grid.vertex_normals: quads on every
+    border of the grid (where a vertex has fewer faces), M = 1 and 3, in pieces of a few quads."""
+    from texrelief.grid import vertex_normals
+    g = torch.Generator().manual_seed(2)
+    n = 23
+    for m in (1, 3):
+        pm = prepare(torch.rand(m, 1, 16, 20, generator=g))
+        stored, lazy = make_heightfield(n, pm, 0.4), make_heightfield(n, pm, 0.4, lazy=True)
+        vn = vertex_normals(stored)
+        counts = [int(c) for c in torch.randint(30, 90, (m,), generator=g)]
+        i, j = torch.randint(0, n, (sum(counts),), generator=g), torch.randint(0, n, (sum(counts),), generator=g)
+        i[:4], j[4:8], i[8:12], j[12:16] = 0, n - 1, n - 1, 0
+        view = torch.repeat_interleave(torch.arange(m), torch.tensor(counts))
+        want = torch.stack([vn[view, i + a, j + b] for a, b in ((0, 0), (0, 1), (1, 0), (1, 1))])
+        assert torch.equal(lazy.corner_normals(i, j, counts, piece=7), want)
+        assert torch.equal(stored.corner_normals(i, j, counts, piece=7), want)
 
 
 @pytest.mark.parametrize("m", [1, 3])
@@ -101,12 +127,16 @@ def test_which_grids_are_lazy_and_what_the_estimate_counts():
     side = int((LAZY_VERTICES) ** 0.5)  # (side)^2 <= LAZY_VERTICES < (side + 1)^2
     kept, huge = Scene(material=mat, grid=side - 1), Scene(material=mat, grid=side)
     assert not lazy_heights(kept) and lazy_heights(huge)
-    assert not lazy_heights(Scene(material=mat, grid=side, normal="geometry"))
+    assert lazy_heights(Scene(material=mat, grid=side, normal="geometry"))
     assert lazy_heights(Scene(material=stack([mat, mat]), grid=side - 1))  # two lattices: over the limit
     cams = Cameras.orbit(1, width=64, height=64)
     kept_est, huge_est = estimate_memory(kept, cams, 1), estimate_memory(huge, cams, 1)
-    # the same maps; the stored lattice (side^2 float32 heights) counted, the lazy one not at all
+    # the same maps; the stored lattice (side^2 float32 heights) counted, the lazy one not at all;
+    # with geometry normals the stored one is counted 4 times (heights + normals), the lazy one still not
     assert kept_est["maps_and_grid"] == huge_est["maps_and_grid"] + side ** 2 * 4
+    geo = {k: estimate_memory(Scene(material=mat, grid=g, normal="geometry"), cams, 1)["maps_and_grid"]
+           for k, g in (("kept", side - 1), ("huge", side))}
+    assert geo["kept"] == huge_est["maps_and_grid"] + 4 * side ** 2 * 4 and geo["huge"] == huge_est["maps_and_grid"]
 
 
 def test_a_compiled_lazy_render_is_the_compiled_stored_render(monkeypatch):

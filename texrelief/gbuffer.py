@@ -104,7 +104,7 @@ def per_pixel(table: torch.Tensor, counts: list) -> torch.Tensor:
 
 
 def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: torch.Tensor,
-                 derivatives: bool = False) -> Surface:
+                 derivatives: bool = False, lazy_normals: bool = False) -> Surface:
     """The drawn pixels of the grid and their attributes.
 
     Args:
@@ -113,6 +113,8 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
         cams: the B cameras the z-buffer was drawn for.
         zbuf: ``(B * H * W,)`` from :func:`texrelief.raster.rasterize_grid`.
         derivatives: also give the analytic uv derivatives per pixel step.
+        lazy_normals: (a lazy ``hf``, ``vnormals`` None) the vertex normals computed at the drawn
+            triangles' corners (:meth:`~texrelief.grid.Heightfield.corner_normals`).
 
     The ``(N, C)`` attributes are views of planar ``(C, N)`` storage (torch's CPU kernels
     vectorise along the innermost dimension only; elementwise ops keep that layout).
@@ -135,16 +137,21 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     dx, dy = cams.pixel_offset
     # the two halves of the keys: triangle id and the rasterizer's depth bits
     tid, zbits = key & 0xFFFFFFFF, key >> 32
-    yc = None
+    yc = vc = None
     if hf.lazy:  # no stored heights: sampled at the drawn triangles' corners (v00, v01, v10, v11)
         q = tid >> 1
         i = q // hf.n
         yc = hf.corners(i, q - i * hf.n, counts)
+        if lazy_normals:  # the triangle's corners: (v00, v01, v10) or (v01, v11, v10)
+            cn = hf.corner_normals(i, q - i * hf.n, counts)
+            odd = (tid & 1).bool()[:, None]
+            vc = torch.stack([torch.where(odd, cn[1], cn[0]), torch.where(odd, cn[3], cn[1]), cn[2]])
+            del cn
     if _compile.int32_on_cpu(zbuf.device, zbuf.numel(), hf.num_vertices, 2 * hf.n * hf.n):  # compiled, CPU: int32
         index, view, tid, zbits = (x.to(torch.int32) for x in (index, view, tid, zbits))
     yf = None if hf.lazy else hf.y.reshape(-1)
     tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, tid, zbits, view, pv, yf, vn, hf.n,
-                                                    hf.views > 1, h, w, float(dx), float(dy), derivatives, yc)
+                                                    hf.views > 1, h, w, float(dx), float(dy), derivatives, yc, vc)
     index, view, tid = index.long(), view.long(), tid.long()
     # A pixel whose ray lies in its triangle's plane (the eye exactly on the surface, the triangle seen
     # edge-on) has no intersection: the plane solve gives t = 0, the eye itself, where the rasterizer's
@@ -160,14 +167,15 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
 
 @maybe_compiled
 def _surface(index, tid, zbits, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
-             dx: float = 0.0, dy: float = 0.0, derivatives: bool = False, yc=None):
+             dx: float = 0.0, dy: float = 0.0, derivatives: bool = False, yc=None, vc=None):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring).
 
     ``index, view (N,)``: the pixels' flat index into ``(B, H, W)`` and their view; ``tid, zbits
     (N,)``: the halves of their z-buffer keys, triangle id and float32 depth bits (int64 all, or
     int32 all). ``pv (12, N)``: per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2)
     and forward. Heights: gathered from ``yf``, the flat lattice(s), or (``yf`` None, a lazy
-    heightfield) given, ``yc (4, N)``, at the quad's corners v00, v01, v10, v11.
+    heightfield) given, ``yc (4, N)``, at the quad's corners v00, v01, v10, v11. Vertex normals:
+    gathered from ``vn (V, 3)``, or given at the triangle's three corners, ``vc (3, N, 3)``.
     """
     dt = pv.dtype
     p_in_view = index - view * (h * w)
@@ -228,7 +236,9 @@ def _surface(index, tid, zbits, view, pv, yf, vn, n: int, per_view: bool, h: int
     b1 = torch.lerp(fx, fx + fz - 1, half1)
     b2 = torch.lerp(fz, 1 - fx, half1)
     bary = stack_last([b0, b1, b2])
-    if vn is None:
+    if vc is not None:
+        nrm = normalize3(b0[:, None] * vc[0] + b1[:, None] * vc[1] + b2[:, None] * vc[2])
+    elif vn is None:
         nrm = stack_last([torch.zeros_like(t), torch.ones_like(t), torch.zeros_like(t)])
     else:
         c0 = base + odd

@@ -21,8 +21,9 @@ from .sampling import PaddedMap, sample
 
 
 #: grids with more lattice vertices than this (4096 x 4096 quads and up: 64 MiB of float32
-#: heights) keep no heights (:func:`make_heightfield` with ``lazy``): the 10000 x 10000 grid's
-#: 381 MiB were most of its render's peak, against ~50 MiB for everything else
+#: heights) keep no heights (:func:`make_heightfield` with ``lazy``), nor vertex normals
+#: (:meth:`Heightfield.corner_normals`): the 10000 x 10000 grid's 381 MiB of heights were most
+#: of its render's peak, against ~50 MiB for everything else (with geometry normals, 6.0 GB)
 LAZY_VERTICES = 1 << 24
 
 
@@ -114,6 +115,65 @@ class Heightfield:
         uv = torch.stack([torch.stack([u0, u1, u0, u1], 1), torch.stack([v0, v0, v1, v1], 1)], -1)  # (N, 4, 2)
         del fi, fj, u0, u1, v0, v1
         return self._sampled(uv.view(-1, 2), [4 * c for c in counts] if counts is not None else None).view(-1, 4).t()
+
+    def corner_normals(self, i: torch.Tensor, j: torch.Tensor, counts: list | None = None,
+                       piece: int = 1 << 16) -> torch.Tensor:
+        """:func:`vertex_normals` ``(4, N, 3)`` at the corners v00, v01, v10, v11 of quads ``(i, j)``
+        (``counts``: see :meth:`at`), from the heights of the 4 x 4 vertices around each quad,
+        sampled ``piece`` quads at a time: the values :func:`vertex_normals` gives, for a lazy
+        heightfield (whose geometry normals are never stored)."""
+        out = torch.empty(4, i.shape[0], 3, device=self.device, dtype=self.dtype)
+        if counts is None or self.views == 1:
+            spans = [(a, min(a + piece, i.shape[0]), None) for a in range(0, i.shape[0], piece)]
+        else:  # pieces within one view each
+            spans, k = [], 0
+            for v, c in enumerate(counts):
+                spans += [(a, min(a + piece, k + c), [0] * v + [min(a + piece, k + c) - a]
+                           + [0] * (len(counts) - v - 1)) for a in range(k, k + c, piece)]
+                k += c
+        for a, b, cnt in spans:
+            out[:, a:b] = self._corner_normals(i[a:b], j[a:b], cnt)
+        return out
+
+    def _corner_normals(self, i, j, counts):
+        n, d = self.n, 2.0 / self.n
+        k = i.shape[0]
+        di = torch.arange(-1, 3, device=i.device).repeat_interleave(4)  # the 4 x 4 patch, row-major
+        dj = torch.arange(-1, 3, device=i.device).repeat(4)
+        pi, pj = i[:, None] + di, j[:, None] + dj  # (K, 16) (rows -1 or n + 1 and so on: masked below)
+        if self.y is not None or self.source is None or self.scale == 0:
+            y = self.at(pi.clamp(0, n).reshape(-1), pj.clamp(0, n).reshape(-1),
+                        None if counts is None else [16 * c for c in counts])
+        else:
+            uv = torch.stack([pj.to(self.dtype) / n, 1.0 - pi.to(self.dtype) / n], -1)  # lattice_uv's arithmetic
+            y = self._sampled(uv.view(-1, 2), None if counts is None else [16 * c for c in counts])
+        y = y.view(k, 4, 4)
+
+        def face(r, c):  # (f0, f1 of quad (i - 1 + r, j - 1 + c)), as vertex_normals computes them
+            y00, y01, y10, y11 = y[:, r, c], y[:, r, c + 1], y[:, r + 1, c], y[:, r + 1, c + 1]
+            dd = torch.full_like(y00, d * d)
+            return (torch.stack([-(y01 - y00) * d, dd, -(y10 - y00) * d], -1),
+                    torch.stack([-(y11 - y10) * d, dd, -(y11 - y01) * d], -1))
+        fs = {(r, c): face(r, c) for r in range(3) for c in range(3)}
+        normals = []
+        for a, b in ((1, 1), (1, 2), (2, 1), (2, 2)):  # v00, v01, v10, v11 in the patch
+        # vertex_normals' four additions, in its order, each where the quad exists (a multiply by 1 or
+        # 0: the same value; x + 0 is x)
+            ga, gb = i + (a - 1), j + (b - 1)  # the vertex's lattice row and column
+            m1 = ((ga < n) & (gb < n)).to(self.dtype)[:, None]
+            m2 = ((ga < n) & (gb >= 1)).to(self.dtype)[:, None]
+            m3 = ((ga >= 1) & (gb < n)).to(self.dtype)[:, None]
+            m4 = ((ga >= 1) & (gb >= 1)).to(self.dtype)[:, None]
+            f0, _ = fs[(a, b)]
+            acc = f0 * m1
+            f0, f1 = fs[(a, b - 1)]
+            acc = acc + (f0 + f1) * m2
+            f0, f1 = fs[(a - 1, b)]
+            acc = acc + (f0 + f1) * m3
+            _, f1 = fs[(a - 1, b - 1)]
+            acc = acc + f1 * m4
+            normals.append(torch.nn.functional.normalize(acc, dim=-1))
+        return torch.stack(normals)
 
     def _sampled(self, uv: torch.Tensor, counts: list | None) -> torch.Tensor:
         """``scale * h`` at points ``uv (N, 2)`` sorted by view (``counts``) when M > 1."""

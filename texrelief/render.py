@@ -72,10 +72,10 @@ def available_memory(device) -> int:
 def lazy_heights(scene: Scene) -> bool:
     """Whether a render of ``scene`` keeps no heightfield (see :class:`~texrelief.grid.Heightfield`):
     its heights (one lattice per map of a batched material) would be more than
-    :data:`~texrelief.grid.LAZY_VERTICES` floats, and it has no geometry normals (which need every
-    vertex's neighbours)."""
+    :data:`~texrelief.grid.LAZY_VERTICES` floats. Its geometry normals, if any, are then not
+    stored either: they are computed at the drawn triangles' corners."""
     mat = scene.material
-    return (scene.grid + 1) ** 2 * mat.batch_size > LAZY_VERTICES and scene.normal != "geometry"
+    return (scene.grid + 1) ** 2 * mat.batch_size > LAZY_VERTICES
 
 
 def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32, outputs=None) -> dict:
@@ -88,10 +88,10 @@ def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch
     mat = scene.material
     maps = sum(getattr(mat, n)[0].numel() * mat.batch_size for n in ("albedo", "height", "normal", "ao")) * fb * 2
     lattice = (scene.grid + 1) ** 2 * fb * (mat.batch_size if scene.displaced else 1)
-    if scene.normal == "geometry" and scene.displaced:
-        lattice *= 4
-    elif lazy_heights(scene):  # no heights kept; a block of rows at a time is in the chunk's fixed bytes
+    if lazy_heights(scene):  # no heights (nor normals) kept; a block of rows at a time is in the chunk's fixed bytes
         lattice = 0
+    elif scene.normal == "geometry" and scene.displaced:
+        lattice *= 4
     out_bytes = b * hw * (floats * fb + 1)
     samples = scene.samples
     chunk = min(batch_size, b) * hw * fb * (_WORK_FLOATS + (2 * floats if samples > 1 else 0)) + _FIXED_BYTES
@@ -238,13 +238,15 @@ class _Prepared:
         displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given
         geometry = displaced and scene.normal == "geometry"
 
-        # a huge grid keeps no heights: they are sampled where used (see grid.Heightfield)
+        # a huge grid keeps no heights (nor vertex normals): they are sampled where used (see
+        # grid.Heightfield); the surface pass then computes the normals at the drawn corners
         lazy = lazy_heights(scene)
+        self.lazy_normals = lazy and geometry
 
         def heightfield():
             hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype,
                                   lazy=lazy)
-            return hf, (vertex_normals(hf) if geometry else None)
+            return hf, (vertex_normals(hf) if geometry and not lazy else None)
         hf_key = ("heightfield", scene.grid, displaced, geometry, float(scene.height_scale), lazy) \
             if not isinstance(scene.height_scale, torch.Tensor) and (scene.grid + 1) ** 2 <= HEIGHTFIELD_KEPT else None
         self.hf, self.vnormals = heightfield() if hf_key is None else mat._cached(hf_key, ("height",), heightfield)
@@ -509,7 +511,7 @@ def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_
     vn = prep.vnormals[sl] if (prep.vnormals is not None and prep.vnormals.shape[0] > 1) else prep.vnormals
     if zbuf is None:
         zbuf = rasterize_grid(hf, cams)
-    surf = grid_surface(hf, vn, cams, zbuf, derivatives=scene.filtering != "bilinear")
+    surf = grid_surface(hf, vn, cams, zbuf, derivatives=scene.filtering != "bilinear", lazy_normals=prep.lazy_normals)
     out = shade(scene, prep, cams, surf, sl)
     gb = GBuffer.from_surface(surf) if keep_gbuffer else None
     return _assemble(scene, surf, out, gb, fields, dest)
