@@ -16,4 +16,6 @@ LOG="${OUT:-.}/gpu_check.log"
   timeout 200 python3 -m texrelief bench --device cuda --rounds 10 --case default --case image --views 256 --compile
   timeout 240 python3 -m pytest -q -x tests/test_raster.py tests/test_render.py tests/test_against_reference.py \
       tests/test_antialias.py tests/test_beyond.py --device cuda
+  # the lazy heights (huge grids) on CUDA: bit-identical to the stored ones there too
+  timeout 120 python3 -m pytest -q -x tests/test_lazy_heights.py -k "not compiled" --device cuda
 } 2>&1 | tee "$LOG"
