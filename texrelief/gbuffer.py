@@ -141,9 +141,10 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     if hf.lazy:  # no stored heights: sampled at the drawn triangles' corners (v00, v01, v10, v11)
         q = tid >> 1
         i = q // hf.n
-        yc = hf.corners(i, q - i * hf.n, counts)
+        j = q - i * hf.n
+        yc = hf.corners(i, j, counts)
         if lazy_normals:  # the triangle's corners: (v00, v01, v10) or (v01, v11, v10)
-            cn = hf.corner_normals(i, q - i * hf.n, counts)
+            cn = hf.corner_normals(i, j, counts)
             odd = (tid & 1).bool()[:, None]
             vc = torch.stack([torch.where(odd, cn[1], cn[0]), torch.where(odd, cn[3], cn[1]), cn[2]])
             del cn

@@ -110,10 +110,8 @@ class Heightfield:
         if self.y is not None or self.source is None or self.scale == 0:
             return torch.stack([self.at(i + di, j + dj, counts) for di, dj in ((0, 0), (0, 1), (1, 0), (1, 1))])
         fi, fj = i.to(self.dtype), j.to(self.dtype)  # (integers: exact, and so are fi + 1, fj + 1)
-        u0, u1 = fj / self.n, (fj + 1) / self.n  # lattice_uv's arithmetic: u = j / n, v = 1 - i / n
-        v0, v1 = 1.0 - fi / self.n, 1.0 - (fi + 1) / self.n
-        uv = torch.stack([torch.stack([u0, u1, u0, u1], 1), torch.stack([v0, v0, v1, v1], 1)], -1)  # (N, 4, 2)
-        del fi, fj, u0, u1, v0, v1
+        uv = self._uv(torch.stack([fi, fi, fi + 1, fi + 1], 1), torch.stack([fj, fj + 1, fj, fj + 1], 1))  # (N, 4, 2)
+        del fi, fj
         return self._sampled(uv.view(-1, 2), [4 * c for c in counts] if counts is not None else None).view(-1, 4).t()
 
     def corner_normals(self, i: torch.Tensor, j: torch.Tensor, counts: list | None = None,
@@ -145,7 +143,7 @@ class Heightfield:
             y = self.at(pi.clamp(0, n).reshape(-1), pj.clamp(0, n).reshape(-1),
                         None if counts is None else [16 * c for c in counts])
         else:
-            uv = torch.stack([pj.to(self.dtype) / n, 1.0 - pi.to(self.dtype) / n], -1)  # lattice_uv's arithmetic
+            uv = self._uv(pi.to(self.dtype), pj.to(self.dtype))
             y = self._sampled(uv.view(-1, 2), None if counts is None else [16 * c for c in counts])
         y = y.view(k, 4, 4)
 
@@ -175,6 +173,11 @@ class Heightfield:
             normals.append(torch.nn.functional.normalize(acc, dim=-1))
         return torch.stack(normals)
 
+    def _uv(self, fi: torch.Tensor, fj: torch.Tensor) -> torch.Tensor:
+        """uv ``(..., 2)`` of lattice rows ``fi`` and columns ``fj`` (floats), by :func:`lattice_uv`'s
+        arithmetic (u = j / n, v = 1 - i / n): the same values, so the same samples."""
+        return torch.stack([fj / self.n, 1.0 - fi / self.n], -1)
+
     def _sampled(self, uv: torch.Tensor, counts: list | None) -> torch.Tensor:
         """``scale * h`` at points ``uv (N, 2)`` sorted by view (``counts``) when M > 1."""
         if self.views == 1:
@@ -200,8 +203,7 @@ class Heightfield:
             return flat.index_select(0, idx)
         if self.source is None or self.scale == 0:
             return torch.zeros(i.shape[0], device=self.device, dtype=self.dtype)
-        # lattice_uv's arithmetic: u = j / n, v = 1 - i / n
-        return self._sampled(torch.stack([j.to(self.dtype) / self.n, 1.0 - i.to(self.dtype) / self.n], -1), counts)
+        return self._sampled(self._uv(i.to(self.dtype), j.to(self.dtype)), counts)
 
 
 def lattice_uv(n: int, rows: slice | None = None, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -231,19 +233,19 @@ def make_heightfield(n: int, height: PaddedMap | None, height_scale: float,
     never holds more than one block of uv. With ``lazy``, no heights are stored: they
     are sampled where they are used (see :class:`Heightfield`), with the same values.
     """
+    sampled = Heightfield(n, None, height if height_scale != 0 else None, float(height_scale),
+                          dtype, torch.device(device) if device is not None else torch.device("cpu"))
     if lazy:
-        return Heightfield(n, None, height if height_scale != 0 else None, float(height_scale),
-                           dtype, torch.device(device) if device is not None else torch.device("cpu"))
+        return sampled
     if rows_per_block is None:
         rows_per_block = max(1, VERTICES_PER_BLOCK // (n + 1))
     m = 1 if height is None else height.data.shape[0]
     y = torch.zeros(m, n + 1, n + 1, device=device, dtype=dtype)
     if height is None or height_scale == 0:
         return Heightfield(n, y)
-    for r0 in range(0, n + 1, rows_per_block):
-        rows = slice(r0, min(n + 1, r0 + rows_per_block))
-        uv = lattice_uv(n, rows, device, dtype)[None].expand(m, -1, -1, -1)
-        y[:, rows] = sample(height, uv)[..., 0] * height_scale
+    for r0 in range(0, n + 1, rows_per_block):  # the stored heights are the lazy ones, row block by row block
+        r1 = min(n + 1, r0 + rows_per_block)
+        y[:, r0:r1] = sampled.rows(r0, r1)
     return Heightfield(n, y)
 
 
