@@ -147,3 +147,21 @@ def test_a_compiled_lazy_render_is_the_compiled_stored_render(monkeypatch):
     assert int(a.mask.sum()) > 500
     for k in BUFFERS:
         assert torch.equal(getattr(a, k), getattr(b, k)), k
+
+
+@pytest.mark.parametrize("normal", ["map", "geometry"])
+def test_a_lazy_render_keeps_the_height_scale_gradient(monkeypatch, normal):
+    """A height scale given as a tensor (inverse rendering) keeps its autograd graph through the
+    lazy heights (sampled rows, corners, corner normals): the gradient is the stored render's, to
+    float64 rounding (the forward values are the same bits; the backward passes sum the same terms
+    in another order: grid_sample's backward against index_select's)."""
+    mat = Material.preset("stones", size=32, dtype=torch.float64)
+    cams = cams_around(size=40, n=2).to(dtype=torch.float64)
+    grads = []
+    for limit in (1 << 62, 0):
+        monkeypatch.setattr(RENDER, "LAZY_VERTICES", limit)
+        s = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
+        res = render(Scene(material=mat, grid=16, normal=normal, height_scale=s), cams, dtype=torch.float64)
+        (res.rgb.sum() + res.depth.sum()).backward()
+        grads.append(s.grad)
+    assert grads[0] != 0 and torch.allclose(grads[0], grads[1], rtol=1e-10, atol=0)

@@ -45,7 +45,7 @@ class Heightfield:
     n: int
     y: torch.Tensor | None
     source: PaddedMap | None = None
-    scale: float = 0.0
+    scale: float | torch.Tensor = 0.0
     dtype: torch.dtype | None = None
     device: torch.device | None = None
 
@@ -233,7 +233,8 @@ def make_heightfield(n: int, height: PaddedMap | None, height_scale: float,
     never holds more than one block of uv. With ``lazy``, no heights are stored: they
     are sampled where they are used (see :class:`Heightfield`), with the same values.
     """
-    sampled = Heightfield(n, None, height if height_scale != 0 else None, float(height_scale),
+    # (height_scale as given: a tensor keeps its autograd graph)
+    sampled = Heightfield(n, None, height if height_scale != 0 else None, height_scale,
                           dtype, torch.device(device) if device is not None else torch.device("cpu"))
     if lazy:
         return sampled
