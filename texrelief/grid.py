@@ -121,30 +121,27 @@ class Heightfield:
         sampled ``piece`` quads at a time: the values :func:`vertex_normals` gives, for a lazy
         heightfield (whose geometry normals are never stored)."""
         out = torch.empty(4, i.shape[0], 3, device=self.device, dtype=self.dtype)
-        if counts is None or self.views == 1:
-            spans = [(a, min(a + piece, i.shape[0]), None) for a in range(0, i.shape[0], piece)]
-        else:  # pieces within one view each
-            spans, k = [], 0
-            for v, c in enumerate(counts):
-                spans += [(a, min(a + piece, k + c), [0] * v + [min(a + piece, k + c) - a]
-                           + [0] * (len(counts) - v - 1)) for a in range(k, k + c, piece)]
-                k += c
-        for a, b, cnt in spans:
-            out[:, a:b] = self._corner_normals(i[a:b], j[a:b], cnt)
+        per_view = counts if self.views > 1 else [i.shape[0]]
+        k = 0
+        for v, c in enumerate(per_view):  # pieces within one view each, of that view's heightfield
+            hf = self.of_views(slice(v, v + 1))
+            for a in range(k, k + c, piece):
+                b = min(a + piece, k + c)
+                out[:, a:b] = hf._corner_normals(i[a:b], j[a:b])
+            k += c
         return out
 
-    def _corner_normals(self, i, j, counts):
+    def _corner_normals(self, i, j):
+        """:meth:`corner_normals` of one heightfield (M = 1)."""
         n, d = self.n, 2.0 / self.n
         k = i.shape[0]
         di = torch.arange(-1, 3, device=i.device).repeat_interleave(4)  # the 4 x 4 patch, row-major
         dj = torch.arange(-1, 3, device=i.device).repeat(4)
         pi, pj = i[:, None] + di, j[:, None] + dj  # (K, 16) (rows -1 or n + 1 and so on: masked below)
         if self.y is not None or self.source is None or self.scale == 0:
-            y = self.at(pi.clamp(0, n).reshape(-1), pj.clamp(0, n).reshape(-1),
-                        None if counts is None else [16 * c for c in counts])
+            y = self.at(pi.clamp(0, n).reshape(-1), pj.clamp(0, n).reshape(-1))
         else:
-            uv = self._uv(pi.to(self.dtype), pj.to(self.dtype))
-            y = self._sampled(uv.view(-1, 2), None if counts is None else [16 * c for c in counts])
+            y = self._sampled(self._uv(pi.to(self.dtype), pj.to(self.dtype)).view(-1, 2), None)
         y = y.view(k, 4, 4)
 
         def face(r, c):  # (f0, f1 of quad (i - 1 + r, j - 1 + c)), as vertex_normals computes them
@@ -155,8 +152,8 @@ class Heightfield:
         fs = {(r, c): face(r, c) for r in range(3) for c in range(3)}
         normals = []
         for a, b in ((1, 1), (1, 2), (2, 1), (2, 2)):  # v00, v01, v10, v11 in the patch
-        # vertex_normals' four additions, in its order, each where the quad exists (a multiply by 1 or
-        # 0: the same value; x + 0 is x)
+            # vertex_normals' four additions, in its order, each where the quad exists (a multiply
+            # by 1 or 0: the same value; x + 0 is x)
             ga, gb = i + (a - 1), j + (b - 1)  # the vertex's lattice row and column
             m1 = ((ga < n) & (gb < n)).to(self.dtype)[:, None]
             m2 = ((ga < n) & (gb >= 1)).to(self.dtype)[:, None]
@@ -184,10 +181,9 @@ class Heightfield:
             return sample(self.source, uv[None, None])[0, 0, :, 0] * self.scale
         parts, k = [], 0
         for v, c in enumerate(counts):
-            src = PaddedMap(self.source.data[v:v + 1], self.source.h, self.source.w)
-            parts.append(sample(src, uv[None, None, k:k + c])[0, 0, :, 0])
+            parts.append(self.of_views(slice(v, v + 1))._sampled(uv[k:k + c], None))
             k += c
-        return torch.cat(parts) * self.scale
+        return torch.cat(parts)
 
     def at(self, i: torch.Tensor, j: torch.Tensor, counts: list | None = None) -> torch.Tensor:
         """Heights ``(N,)`` of lattice vertices ``(i, j)`` (integer tensors ``(N,)``). With M
