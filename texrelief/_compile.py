@@ -6,7 +6,9 @@ asks for compilation (``render(..., compile=True)``, ``texrelief render
 sizes; one variant per thread count, dtype or None-or-tensor argument, up to
 :data:`RECOMPILE_LIMIT` of them). The first compiled call costs seconds to a
 minute (Inductor keeps an on-disk cache, so later processes start faster); eager
-stays the default so that a first ``texrelief render`` is quick.
+stays the default so that a first ``texrelief render`` is quick. On several threads the
+compiled loops are built parallel whatever size they are first compiled for (see
+:func:`_dynamic_threads`).
 """
 from __future__ import annotations
 
@@ -72,6 +74,28 @@ def int32_on_cpu(device, *sizes: int) -> bool:
     return compiled_on_cpu(device) and max(sizes) < 2 ** 31
 
 
+def _dynamic_threads():
+    """Inductor's ``cpp.dynamic_threads`` on (where this torch has it) while texrelief compiles.
+
+    Inductor decides at compile time whether a CPU loop runs on several threads, from the size of
+    the example the function is first compiled with (``dynamic=True`` keeps the code for every
+    later size), and its on-disk cache (keyed by the graph, not by that size) hands the same code
+    to later processes. A function first compiled on a small input -- a small scene, a single
+    view, a rare size class -- then ran its loops on one thread for good, in that process and in
+    every later one on the machine: on two threads, after one compiled render of a 4x4 grid, the
+    32-view default scene set its triangles up in 0.76 ms per view instead of 0.45-0.51.
+    ``dynamic_threads`` makes every loop that would be serial a parallel region sized by OpenMP at
+    run time (torch's thread count), whatever size the code was built for. Part of the config, so
+    of the cache key too: code built without it is not reused."""
+    try:
+        import torch._inductor.config as inductor_config
+    except ImportError:  # pragma: no cover - a torch without Inductor cannot compile anyway
+        return contextlib.nullcontext()
+    if not hasattr(inductor_config.cpp, "dynamic_threads"):  # pragma: no cover - older torch
+        return contextlib.nullcontext()
+    return inductor_config.patch({"cpp.dynamic_threads": True})
+
+
 @contextlib.contextmanager
 def compiling(enabled: bool = True):
     """Within this block the :func:`maybe_compiled` functions run compiled (when ``enabled``)."""
@@ -81,10 +105,11 @@ def compiling(enabled: bool = True):
     # functions run (read when a call misses every variant, i.e. inside this block)
     limit = contextlib.nullcontext()
     if enabled and not _LIMIT_KW:
-        import torch._dynamo  # (not imported by ``import torch`` in every version)
-        limit = torch._dynamo.config.patch(cache_size_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.cache_size_limit))
+        import torch._dynamo as dynamo  # (not imported by ``import torch`` in every version)
+        limit = dynamo.config.patch(cache_size_limit=max(RECOMPILE_LIMIT, dynamo.config.cache_size_limit))
+    threads = _dynamic_threads() if enabled and torch.get_num_threads() > 1 else contextlib.nullcontext()
     try:
-        with limit:
+        with limit, threads:
             yield
     finally:
         _state["enabled"] = prev
