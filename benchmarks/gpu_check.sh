@@ -2,7 +2,7 @@
 # The prepared CUDA check (issue 3, target 7): run it on a machine with a GPU, e.g. through the
 # workplace's device tool from the repository root:  bash benchmarks/gpu_check.sh
 # It prints views/s of the standard cases (targets 1-3) eager and compiled, then runs the core tests
-# on CUDA. Everything it prints also goes to ${OUT:-.}/gpu_check.log. Budget: about 7 minutes.
+# on CUDA. Everything it prints also goes to ${OUT:-.}/gpu_check.log. Budget: about 8 minutes.
 set -uo pipefail
 LOG="${OUT:-.}/gpu_check.log"
 {
@@ -14,6 +14,9 @@ LOG="${OUT:-.}/gpu_check.log"
   # target 7's views/s at 256x256 wants a batch that fills the GPU: 256 views a call
   timeout 120 python3 -m texrelief bench --device cuda --rounds 10 --case default --case image --views 256
   timeout 200 python3 -m texrelief bench --device cuda --rounds 10 --case default --case image --views 256 --compile
+  # target 6 on the GPU: ms/view of one view a call against 32 views in one call (their ratio)
+  timeout 90 python3 -m texrelief bench --device cuda --rounds 10 --case default --views 1
+  timeout 90 python3 -m texrelief bench --device cuda --rounds 10 --case default --views 32
   timeout 240 python3 -m pytest -q -x tests/test_raster.py tests/test_render.py tests/test_against_reference.py \
       tests/test_antialias.py tests/test_beyond.py --device cuda
   # the lazy heights (huge grids) on CUDA: bit-identical to the stored ones there too
