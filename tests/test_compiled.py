@@ -221,8 +221,9 @@ from texrelief._compile import compiling
 
 torch.set_num_threads(int(sys.argv[1]))
 x = torch.linspace(-0.5, 0.5, 8)  # 8 vertices: Inductor's size hint alone would keep the loops serial
+on = torch.get_num_threads() > 1 and os.environ.get("TEXRELIEF_DYNAMIC_THREADS") != "0"
 with compiling():
-    assert inductor_config.cpp.dynamic_threads == (torch.get_num_threads() > 1)
+    assert inductor_config.cpp.dynamic_threads == on
     got = raster._vertex_records(x, x.flip(0), torch.full_like(x, 2.0), 16, 16)
 assert not inductor_config.cpp.dynamic_threads  # restored after the block
 assert torch.equal(got, raster._vertex_records.eager(x, x.flip(0), torch.full_like(x, 2.0), 16, 16))
@@ -239,14 +240,16 @@ def test_compiled_loops_run_on_every_thread_whatever_size_they_were_first_compil
     on-disk cache, which is keyed by the graph, not the size. A first compiled render of a small scene
     then left the 32-view default scene's triangle set-up on one thread for good (0.76 against 0.45 ms
     per view on two). Inside ``compiling()`` on several threads every generated loop is a parallel
-    region (Inductor's ``cpp.dynamic_threads``); on one thread the code is left as Inductor builds it."""
+    region (Inductor's ``cpp.dynamic_threads``); on one thread, or with ``TEXRELIEF_DYNAMIC_THREADS=0``,
+    the code is left as Inductor builds it."""
     import os
     import subprocess
     import sys
-    for threads in (2, 1):
-        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / f"inductor{threads}"))
+    for threads, flag in ((2, "1"), (1, "1"), (2, "0")):
+        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / f"inductor{threads}-{flag}"),
+                   TEXRELIEF_DYNAMIC_THREADS=flag)
         out = subprocess.run([sys.executable, "-c", _TINY_FIRST, str(threads)], env=env, capture_output=True,
                              text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-3000:]
         parallel, kernels = map(int, out.stdout.split()[-2:])
-        assert parallel == (kernels if threads > 1 else 0), (threads, parallel, kernels)
+        assert parallel == (kernels if threads > 1 and flag == "1" else 0), (threads, flag, parallel, kernels)

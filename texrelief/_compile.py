@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import inspect
+import os
 
 import torch
 
@@ -86,7 +87,13 @@ def _dynamic_threads():
     32-view default scene set its triangles up in 0.76 ms per view instead of 0.45-0.51.
     ``dynamic_threads`` makes every loop that would be serial a parallel region sized by OpenMP at
     run time (torch's thread count), whatever size the code was built for. Part of the config, so
-    of the cache key too: code built without it is not reused."""
+    of the cache key too: code built without it is not reused. Off on one thread (nothing to
+    gain there; the default scene compiled 1.046x slower with it), and where
+    ``TEXRELIEF_DYNAMIC_THREADS=0`` (to compare, e.g. on a machine with many cores, where each
+    parallel region costs more to start)."""
+    if torch.get_num_threads() == 1 or \
+            os.environ.get("TEXRELIEF_DYNAMIC_THREADS", "1").strip().lower() in ("0", "false", "no", "off"):
+        return contextlib.nullcontext()
     try:
         import torch._inductor.config as inductor_config
     except ImportError:  # pragma: no cover - a torch without Inductor cannot compile anyway
@@ -107,7 +114,7 @@ def compiling(enabled: bool = True):
     if enabled and not _LIMIT_KW:
         import torch._dynamo as dynamo  # (not imported by ``import torch`` in every version)
         limit = dynamo.config.patch(cache_size_limit=max(RECOMPILE_LIMIT, dynamo.config.cache_size_limit))
-    threads = _dynamic_threads() if enabled and torch.get_num_threads() > 1 else contextlib.nullcontext()
+    threads = _dynamic_threads() if enabled else contextlib.nullcontext()
     try:
         with limit, threads:
             yield
