@@ -156,6 +156,33 @@ def test_bench_lines_say_the_sizes_that_were_rendered(monkeypatch, quick, views)
         assert all(v * w * h <= 16 * 256 * 256 for _, v, w, h in calls)
 
 
+def test_bench_says_how_compiled_cpu_loops_are_threaded(monkeypatch):
+    """Compiled on a CPU, ``texrelief bench``'s first line says whether Inductor's loops are sized at
+    run time (texrelief._compile): on several threads unless ``TEXRELIEF_DYNAMIC_THREADS=0``, never on
+    one; eager lines say nothing of it (recorded renders here, nothing compiled)."""
+    import importlib
+
+    import torch
+
+    from texrelief.bench import run_bench
+    rm = importlib.import_module("texrelief.render")
+    monkeypatch.setattr(rm, "render", lambda scene, cams, **kw: None)
+    threads = torch.get_num_threads()
+
+    def header(**kw):
+        lines = []
+        run_bench(rounds=1, out=lines.append, cases=["default"], **kw)
+        return lines[0]
+    try:
+        assert "dynamic threads on" in header(compile=True, threads=2)
+        assert "dynamic threads off" in header(compile=True, threads=1)
+        assert "dynamic threads" not in header(compile=False, threads=2)
+        monkeypatch.setenv("TEXRELIEF_DYNAMIC_THREADS", "0")
+        assert "dynamic threads off" in header(compile=True, threads=2)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_an_out_folder_that_cannot_be_made_is_refused_before_any_work(tmp_path):
     (tmp_path / "afile").write_text("a file, not a folder")
     p = small_scene(tmp_path)

@@ -75,6 +75,13 @@ def int32_on_cpu(device, *sizes: int) -> bool:
     return compiled_on_cpu(device) and max(sizes) < 2 ** 31
 
 
+def dynamic_threads() -> bool:
+    """Whether :func:`compiling` builds CPU loops with Inductor's ``cpp.dynamic_threads`` at the
+    current thread count (see :func:`_dynamic_threads`): several threads, a torch that has the
+    option, and ``TEXRELIEF_DYNAMIC_THREADS`` not ``0``."""
+    return not isinstance(_dynamic_threads(), contextlib.nullcontext)
+
+
 def _dynamic_threads():
     """Inductor's ``cpp.dynamic_threads`` on (where this torch has it) while texrelief compiles.
 

@@ -94,9 +94,14 @@ def run_bench(device="cpu", threads=None, compile=False, quick=False, rounds=5, 
         if device.type == "cuda":
             torch.cuda.synchronize(device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or platform.machine())
+    from ._compile import dynamic_threads
     from .allocator import is_tuned
+    # compiled on a CPU, whether Inductor's loops are sized at run time (texrelief._compile): two runs
+    # with and without TEXRELIEF_DYNAMIC_THREADS=0 say which is which
+    loops = f" (CPU loops: dynamic threads {'on' if dynamic_threads() else 'off'})" \
+        if compile and device.type == "cpu" else ""
     out(f"texrelief bench: device {device} ({name}), {torch.get_num_threads()} threads, torch {torch.__version__}, "
-        f"commit {_commit()}, {'compiled' if compile else 'eager'}{', quick' if quick else ''}, "
+        f"commit {_commit()}, {'compiled' + loops if compile else 'eager'}{', quick' if quick else ''}, "
         f"allocator {'tuned' if is_tuned() else 'default'}")
     results = {}
     for case in cases or list(CASES):
