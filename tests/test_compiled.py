@@ -248,6 +248,7 @@ def test_compiled_loops_run_on_every_thread_whatever_size_they_were_first_compil
     for threads, flag in ((2, "1"), (1, "1"), (2, "0")):
         env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / f"inductor{threads}-{flag}"),
                    TEXRELIEF_DYNAMIC_THREADS=flag)
+        env.pop("TORCHINDUCTOR_CPP_DYNAMIC_THREADS", None)  # (Inductor's own default for it: off)
         out = subprocess.run([sys.executable, "-c", _TINY_FIRST, str(threads)], env=env, capture_output=True,
                              text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-3000:]
