@@ -429,3 +429,20 @@ def test_rasterize_of_no_faces_is_empty_and_int32_faces_are_indices():
     a = rasterize(v, torch.tensor([[0, 1, 2]]), cams)
     b = rasterize(v, torch.tensor([[0, 1, 2]], dtype=torch.int32), cams)
     assert bool(a.mask.any()) and torch.equal(a.tri_id, b.tri_id) and torch.equal(a.bary, b.bary)
+
+
+@pytest.mark.parametrize("n", [0, 1, 4095, 4096, 20000, 32767, 32768, 50000])
+def test_class_order_is_the_stable_argsort(n):
+    """The rasterizer's class sort pads lists of 2^12 to 2^15 keys up to 2^15 (torch's CPU sort is
+    a comparison sort below that, ~7x slower at 20,000 keys): the order must be exactly
+    ``torch.argsort(cls, stable=True)``'s, ties in their original order, every class up to 66 and
+    the padding's 255 left out -- checked against the plain sort and by brute force."""
+    from texrelief.raster import _DROPPED, _class_order
+    g = torch.Generator().manual_seed(n)
+    cls = torch.randint(0, _DROPPED + 1, (n,), generator=g).to(torch.uint8)
+    got = _class_order(cls)
+    assert torch.equal(got, torch.argsort(cls, stable=True))
+    # brute force: the sorted keys are non-decreasing and equal keys keep increasing positions
+    key = cls.to(torch.int64)[got] * (n + 1) + got
+    assert got.shape == (n,) and (key[1:] > key[:-1]).all()
+    assert torch.equal(torch.sort(got).values, torch.arange(n))

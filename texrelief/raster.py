@@ -361,9 +361,28 @@ def _rasterize_records(r0, r1, r2, view, tid, h: int, w: int, zbuf: torch.Tensor
     if kept == 0:
         return
     # classes contiguous, dropped ones cut
-    order, counts = _merge_rare(torch.argsort(cls, stable=True)[:kept], counts)
+    order, counts = _merge_rare(_class_order(cls)[:kept], counts)
     rec, irec = rec.index_select(1, order), irec.index_select(1, order)  # (3x faster than rec[:, order])
     _draw_classes(rec, irec, counts, 0, h, w, zbuf, candidate_chunk)
+
+
+#: torch's CPU sort is a radix sort from this many integer keys on (``at::internal::GRAIN_SIZE``),
+#: a comparison sort below (~45 ns a key here): a class list of :data:`CLASS_SORT_PADDED_FROM` keys
+#: or more and fewer than this is padded up to it before sorting (one view of the default scene:
+#: 20,000 triangles, 0.95 against 0.14 ms on one thread, 0.83 against 0.10 on two)
+RADIX_SORT_MIN = 1 << 15
+#: shorter lists are sorted as they are (4,000 keys: 0.13 ms either way)
+CLASS_SORT_PADDED_FROM = 1 << 12
+
+
+def _class_order(cls: torch.Tensor) -> torch.Tensor:
+    """``torch.argsort(cls, stable=True)`` of a flat uint8 class list, padded past the CPU's
+    comparison-sort sizes (see :data:`RADIX_SORT_MIN`) with keys that sort last (255, above every
+    class), which the result leaves out: the same order."""
+    n = cls.numel()
+    if cls.device.type == "cpu" and CLASS_SORT_PADDED_FROM <= n < RADIX_SORT_MIN:
+        return torch.argsort(torch.cat([cls, cls.new_full((RADIX_SORT_MIN - n,), 255)]), stable=True)[:n]
+    return torch.argsort(cls, stable=True)
 
 
 def _merge_rare(order: torch.Tensor, counts: list):
@@ -643,7 +662,7 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
     with ``vmaj`` (the vertex-major copy of ``vrec``) the set-up gathers the corners from it.
     """
     # classes contiguous (stable: views in order), dropped cut
-    order, counts = _merge_rare(torch.argsort(cls, stable=True)[:kept], counts)
+    order, counts = _merge_rare(_class_order(cls)[:kept], counts)
     src = vrec.view(_VREC, -1)
     ncross = counts[_CROSS]
     boxed = kept - ncross  # dense and large classes, then the near-plane crossings
