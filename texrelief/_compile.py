@@ -79,7 +79,14 @@ def dynamic_threads() -> bool:
     """Whether :func:`compiling` builds CPU loops with Inductor's ``cpp.dynamic_threads`` at the
     current thread count (see :func:`_dynamic_threads`): several threads, a torch that has the
     option, and ``TEXRELIEF_DYNAMIC_THREADS`` not ``0``."""
-    return not isinstance(_dynamic_threads(), contextlib.nullcontext)
+    if torch.get_num_threads() == 1 or \
+            os.environ.get("TEXRELIEF_DYNAMIC_THREADS", "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    try:
+        import torch._inductor.config as inductor_config
+    except ImportError:  # pragma: no cover - a torch without Inductor cannot compile anyway
+        return False
+    return hasattr(inductor_config.cpp, "dynamic_threads")  # (not in older torch)
 
 
 def _dynamic_threads():
@@ -98,15 +105,9 @@ def _dynamic_threads():
     gain there; the default scene compiled 1.046x slower with it), and where
     ``TEXRELIEF_DYNAMIC_THREADS=0`` (to compare, e.g. on a machine with many cores, where each
     parallel region costs more to start)."""
-    if torch.get_num_threads() == 1 or \
-            os.environ.get("TEXRELIEF_DYNAMIC_THREADS", "1").strip().lower() in ("0", "false", "no", "off"):
+    if not dynamic_threads():
         return contextlib.nullcontext()
-    try:
-        import torch._inductor.config as inductor_config
-    except ImportError:  # pragma: no cover - a torch without Inductor cannot compile anyway
-        return contextlib.nullcontext()
-    if not hasattr(inductor_config.cpp, "dynamic_threads"):  # pragma: no cover - older torch
-        return contextlib.nullcontext()
+    import torch._inductor.config as inductor_config
     return inductor_config.patch({"cpp.dynamic_threads": True})
 
 
