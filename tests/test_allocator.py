@@ -61,3 +61,53 @@ def test_tuning_can_be_turned_off_for_the_command(monkeypatch):
     from texrelief import allocator
     monkeypatch.setenv("TEXRELIEF_TUNE_ALLOCATOR", "0")
     assert allocator.tune_allocator_unless_disabled() is False
+
+
+@pytest.mark.parametrize("text,on", [("0", False), ("off", False), ("OFF", False), (" No ", False),
+                                     ("False", False), ("1", True), ("on", True), ("YES", True), ("true", True),
+                                     ("", True)])
+def test_both_switches_read_the_same_words(monkeypatch, text, on):
+    """``TEXRELIEF_TUNE_ALLOCATOR`` and ``TEXRELIEF_DYNAMIC_THREADS`` accept the same on/off words in
+    any case (they did not: ``OFF`` turned off only the second); empty means the default, on."""
+    import torch
+
+    from texrelief import _compile, allocator
+    from texrelief._checks import env_switch
+    for name in ("TEXRELIEF_TUNE_ALLOCATOR", "TEXRELIEF_DYNAMIC_THREADS", "TEXRELIEF_SOME_SWITCH"):
+        monkeypatch.setenv(name, text)
+        assert env_switch(name) is on
+        assert env_switch(name, default=False) is (on and text != "")
+    calls = []
+    monkeypatch.setattr(allocator, "tune_allocator", lambda: calls.append(1) or True)
+    assert allocator.tune_allocator_unless_disabled() is on and len(calls) == int(on)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        import torch._inductor.config as inductor_config
+        # on two threads: on where the switch is, and this torch has the option
+        assert _compile.dynamic_threads() is (on and hasattr(inductor_config.cpp, "dynamic_threads"))
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("name", ["TEXRELIEF_TUNE_ALLOCATOR", "TEXRELIEF_DYNAMIC_THREADS"])
+def test_a_switch_that_is_not_on_or_off_is_refused_by_name(monkeypatch, name):
+    from texrelief import _compile, allocator
+    monkeypatch.setenv(name, "maybe")
+    with pytest.raises(TexreliefError, match=f"{name}.*'maybe'"):
+        if name == "TEXRELIEF_TUNE_ALLOCATOR":
+            allocator.tune_allocator_unless_disabled()
+        else:
+            _compile.dynamic_threads()  # (refused on one thread too, where the switch does nothing)
+
+
+def test_the_command_refuses_a_bad_switch_before_any_work(tmp_path):
+    """``texrelief render`` with ``TEXRELIEF_TUNE_ALLOCATOR=maybe``: the variable and value named, exit 2,
+    no traceback, nothing written."""
+    import os
+    env = dict(os.environ, TEXRELIEF_TUNE_ALLOCATOR="maybe")
+    r = subprocess.run([sys.executable, "-m", "texrelief", "render", "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 2, r.stderr
+    assert "TEXRELIEF_TUNE_ALLOCATOR" in r.stderr and "'maybe'" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "out").exists()

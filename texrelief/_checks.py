@@ -89,6 +89,22 @@ def check_bool(value: Any, where: str) -> bool:
     return value
 
 
+#: what :func:`env_switch` reads as off / on (case and surrounding spaces ignored)
+_OFF, _ON = ("0", "false", "no", "off"), ("1", "true", "yes", "on")
+
+
+def env_switch(name: str, default: bool = True) -> bool:
+    """The on/off environment variable ``name``: ``0 false no off`` / ``1 true yes on`` (any case),
+    ``default`` where it is unset or empty; anything else raises, naming the variable and value."""
+    text = os.environ.get(name, "").strip().lower()
+    if not text:
+        return default
+    if text in _OFF or text in _ON:
+        return text in _ON
+    raise TexreliefError(f"environment variable {name}: expected one of {', '.join(_OFF + _ON)}, "
+                         f"got {os.environ[name]!r}")
+
+
 def check_choice(value: Any, where: str, choices: Sequence[str]) -> str:
     if not isinstance(value, str) or value not in choices:
         raise SceneError(f"{where}: expected one of {', '.join(choices)}, got {value!r}")

@@ -15,9 +15,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import inspect
-import os
-
 import torch
+
+from ._checks import env_switch
 
 _state = {"enabled": False}
 _compiled: dict = {}
@@ -79,8 +79,7 @@ def dynamic_threads() -> bool:
     """Whether :func:`compiling` builds CPU loops with Inductor's ``cpp.dynamic_threads`` at the
     current thread count (see :func:`_dynamic_threads`): several threads, a torch that has the
     option, and ``TEXRELIEF_DYNAMIC_THREADS`` not ``0``."""
-    if torch.get_num_threads() == 1 or \
-            os.environ.get("TEXRELIEF_DYNAMIC_THREADS", "1").strip().lower() in ("0", "false", "no", "off"):
+    if not env_switch("TEXRELIEF_DYNAMIC_THREADS") or torch.get_num_threads() == 1:  # (a bad value: refused on any thread count)
         return False
     try:
         import torch._inductor.config as inductor_config

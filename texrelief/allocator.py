@@ -19,10 +19,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import os
 import platform
 
-from ._checks import TexreliefError
+from ._checks import TexreliefError, env_switch
 
 #: glibc's mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
@@ -75,7 +74,8 @@ def is_tuned() -> bool:
 
 def tune_allocator_unless_disabled() -> bool:
     """:func:`tune_allocator` with its defaults, unless ``TEXRELIEF_TUNE_ALLOCATOR=0`` (the
-    ``texrelief`` command and the benchmarks call this)."""
-    if os.environ.get("TEXRELIEF_TUNE_ALLOCATOR", "1").strip() in ("0", "false", "no", "off"):
+    ``texrelief`` command and the benchmarks call this; any case of ``0 false no off`` turns it
+    off, a value that is not an on/off word raises, see :func:`texrelief._checks.env_switch`)."""
+    if not env_switch("TEXRELIEF_TUNE_ALLOCATOR"):
         return False
     return tune_allocator()

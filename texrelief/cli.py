@@ -92,8 +92,8 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     from ._checks import TexreliefError
     from .allocator import tune_allocator_unless_disabled
-    tune_allocator_unless_disabled()  # a process of ours: keep freed buffers (see texrelief.allocator)
     try:
+        tune_allocator_unless_disabled()  # a process of ours: keep freed buffers (see texrelief.allocator)
         return int(args.func(args) or 0)
     except TexreliefError as e:
         print(f"texrelief {args.command}: error: {e}", file=sys.stderr)
