@@ -165,3 +165,42 @@ def test_a_lazy_render_keeps_the_height_scale_gradient(monkeypatch, normal):
         (res.rgb.sum() + res.depth.sum()).backward()
         grads.append(s.grad)
     assert grads[0] != 0 and torch.allclose(grads[0], grads[1], rtol=1e-10, atol=0)
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 24, 40), (3, 1, 7, 5), (1, 1, 1, 9), (1, 1, 6, 1), (1, 1, 1, 1)])
+def test_heights_are_bilinear_with_repeat_at_the_lattice_uv(shape):
+    """The heights, stored (rows) and lazy (at, corners, corner patches past the border), against a
+    brute-force float64 GL_REPEAT bilinear lookup (tests/reference.py) at uv = (j / n, 1 - i / n),
+    and against the renderer's own map lookup (``sampling.sample``, grid_sample), to float rounding;
+    a constant map gives its value exactly (the lerps of texture hardware). Tolerance: float32 texel
+    coordinates (a few ulps of up to 40.5) times this map's steepest step, 0.3 per texel: ~2e-6."""
+    import os
+    import numpy as np
+    sys.path.insert(0, os.path.dirname(__file__))
+    import reference as ref
+
+    from texrelief.grid import lattice_uv
+    from texrelief.sampling import sample
+    g = torch.Generator().manual_seed(11)
+    m = shape[0]
+    tex = torch.rand(shape, generator=g)
+    pm = prepare(tex)
+    for n in (1, 7, 64):
+        stored = make_heightfield(n, pm, 0.3)
+        uv = lattice_uv(n, dtype=torch.float64).numpy()
+        for k in range(m):
+            want = 0.3 * ref.sample_bilinear_repeat(tex[k].permute(1, 2, 0).double().numpy(), uv)[..., 0]
+            np.testing.assert_allclose(stored.y[k].double().numpy(), want, rtol=0, atol=2e-6)
+        grid = sample(pm, lattice_uv(n)[None].expand(m, -1, -1, -1))[..., 0] * 0.3
+        torch.testing.assert_close(stored.y, grid, rtol=0, atol=2e-6)
+        # lazy at scattered vertices, with patches past the lattice's border (corner normals read them)
+        lazy = make_heightfield(n, pm, 0.3, lazy=True)
+        i = torch.randint(-1, n + 2, (200,), generator=g)
+        j = torch.randint(-1, n + 2, (200,), generator=g)
+        one = lazy.of_views(slice(0, 1))
+        got = one._sampled(one._uv(i.float(), j.float()), None)
+        want = 0.3 * ref.sample_bilinear_repeat(tex[0].permute(1, 2, 0).double().numpy(),
+                                                np.stack([j.numpy() / n, 1 - i.numpy() / n], -1))[..., 0]
+        np.testing.assert_allclose(got.double().numpy(), want, rtol=0, atol=2e-6)
+    flat = make_heightfield(9, prepare(torch.full((1, 1, 5, 3), 0.7)), 1.0)
+    assert bool((flat.y == torch.tensor(0.7)).all())

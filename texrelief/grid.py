@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .sampling import PaddedMap, sample
+from .sampling import PaddedMap
 
 
 #: grids with more lattice vertices than this (4096 x 4096 quads and up: 64 MiB of float32
@@ -101,8 +101,20 @@ class Heightfield:
             return self.y[:, r0:r1]
         if self.source is None or self.scale == 0:
             return torch.zeros(self.views, r1 - r0, self.n + 1, device=self.device, dtype=self.dtype)
-        uv = lattice_uv(self.n, slice(r0, r1), self.device, self.dtype)[None].expand(self.views, -1, -1, -1)
-        return sample(self.source, uv)[..., 0] * self.scale
+        # bilinear with repeat, separable on the lattice (u depends on the column only, v on the row
+        # only): each lattice row's two texel rows blended once, then each column's two texels of
+        # that blend; the 10000x10000 grid's rows cost 0.37 s a render instead of 1.58 with
+        # grid_sample at every vertex (one thread, AMD machine)
+        d = self._texels()  # (M, h + 2, w + 2)
+        y0, wy = _texel(torch.arange(r0, r1, device=self.device, dtype=self.dtype), self.n, self.source.h, True)
+        x0, wx = self._columns()
+        top, bot = d.index_select(1, y0), d.index_select(1, y0 + 1)
+        blend = top + (bot - top) * wy[:, None]  # (M, R, w + 2)
+        del top, bot
+        shape = blend.shape[:2] + x0.shape  # (a gather with the columns' taps broadcast: index_select along
+        left = torch.gather(blend, 2, x0.expand(shape))  # the last dimension was 7x slower)
+        right = torch.gather(blend, 2, (x0 + 1).expand(shape))
+        return (left + (right - left) * wx) * self.scale
 
     def corners(self, i: torch.Tensor, j: torch.Tensor, counts: list | None = None) -> torch.Tensor:
         """Heights ``(4, N)`` of the corners v00, v01, v10, v11 of quads ``(i, j)`` (``counts``:
@@ -171,14 +183,43 @@ class Heightfield:
         return torch.stack(normals)
 
     def _uv(self, fi: torch.Tensor, fj: torch.Tensor) -> torch.Tensor:
-        """uv ``(..., 2)`` of lattice rows ``fi`` and columns ``fj`` (floats), by :func:`lattice_uv`'s
-        arithmetic (u = j / n, v = 1 - i / n): the same values, so the same samples."""
-        return torch.stack([fj / self.n, 1.0 - fi / self.n], -1)
+        """Lattice rows ``fi`` and columns ``fj`` (floats) of points, ``(..., 2)`` as (row, column)."""
+        return torch.stack([fi, fj], -1)
+
+    def _texels(self) -> torch.Tensor:
+        """The padded height map as ``(M, h + 2, w + 2)`` of the heights' dtype."""
+        return self.source.data[:, 0].to(self.dtype)
+
+    def _columns(self):
+        """:func:`_texel` of every lattice column."""
+        return _texel(torch.arange(self.n + 1, device=self.device, dtype=self.dtype), self.n, self.source.w, False)
+
+    def _bilinear(self, fi: torch.Tensor, fj: torch.Tensor, piece: int = 1 << 16) -> torch.Tensor:
+        """The height map (M = 1) at lattice points (rows ``fi``, columns ``fj``, floats ``(N,)``)
+        with :meth:`rows`' arithmetic, tap for tap: the same values. ``piece`` points at a time
+        (a lazy surface pass samples 4 or 16 points per drawn pixel: its temporaries stay small)."""
+        if fi.shape[0] > piece:
+            return torch.cat([self._bilinear(fi[a:a + piece], fj[a:a + piece], piece)
+                              for a in range(0, fi.shape[0], piece)])
+        flat = self._texels()[0]
+        wp = flat.shape[1]
+        flat = flat.reshape(-1)
+        y0, wy = _texel(fi, self.n, self.source.h, True)
+        x0, wx = _texel(fj, self.n, self.source.w, False)
+        at = y0 * wp + x0
+        del y0, x0
+        t0, t1 = flat.index_select(0, at), flat.index_select(0, at + wp)
+        left = t0 + (t1 - t0) * wy
+        t0, t1 = flat.index_select(0, at + 1), flat.index_select(0, at + (wp + 1))
+        right = t0 + (t1 - t0) * wy
+        del t0, t1, at, wy
+        return left + (right - left) * wx
 
     def _sampled(self, uv: torch.Tensor, counts: list | None) -> torch.Tensor:
-        """``scale * h`` at points ``uv (N, 2)`` sorted by view (``counts``) when M > 1."""
+        """``scale * h`` at lattice points ``uv (N, 2)`` (:meth:`_uv`: row, column) sorted by view
+        (``counts``) when M > 1."""
         if self.views == 1:
-            return sample(self.source, uv[None, None])[0, 0, :, 0] * self.scale
+            return self._bilinear(uv[:, 0], uv[:, 1]) * self.scale
         parts, k = [], 0
         for v, c in enumerate(counts):
             parts.append(self.of_views(slice(v, v + 1))._sampled(uv[k:k + c], None))
@@ -200,6 +241,26 @@ class Heightfield:
         if self.source is None or self.scale == 0:
             return torch.zeros(i.shape[0], device=self.device, dtype=self.dtype)
         return self._sampled(self._uv(i.to(self.dtype), j.to(self.dtype)), counts)
+
+
+def _texel(f: torch.Tensor, n: int, size: int, rows: bool):
+    """Where lattice index ``f`` (float: row i with ``rows``, else column j) samples a wrap-padded
+    map of ``size`` texels along that axis: its first tap ``(int64)`` and the weight of the second.
+
+    uv = (j / n, 1 - i / n) (:func:`lattice_uv`), reduced modulo 1 (repeat); texel centre k of the
+    padded map (border texel 0, the map's texel k - 1) is at coordinate k, so coordinate
+    ``frac(u) * w + 0.5`` along columns and ``(1 - frac(v)) * h + 0.5`` along rows (the image's row 0
+    at v = 1): what ``sampling.sample`` reads there through grid_sample, without its round trip
+    through [-1, 1] (weights within a few float ulps of it)."""
+    t = f / n
+    if rows:
+        t = 1.0 - t
+    t = t - torch.floor(t)
+    if rows:
+        t = 1.0 - t
+    x = t * size + 0.5
+    x0 = torch.floor(x)
+    return x0.long(), x - x0
 
 
 def lattice_uv(n: int, rows: slice | None = None, device=None, dtype=torch.float32) -> torch.Tensor:
