@@ -214,3 +214,65 @@ def test_a_failed_write_exits_1_naming_the_file_and_keeps_the_folder(tmp_path, m
     assert "texrelief render: error: No space left on device: " in err and "buffers.npz" in err
     assert os.listdir(out) == ["keep.txt"] and (out / "keep.txt").read_text() == "earlier work"
     assert sorted(os.listdir(tmp_path)) == ["out"]  # the temporary folder removed
+
+
+def test_render_shows_progress_for_long_work_and_none_with_quiet(tmp_path, monkeypatch, capsys):
+    """``texrelief render`` draws a bar on stderr for the rendering (views) and the writing (files)
+    once each has lasted ``BAR_DELAY_S`` (0 here: every update drawn), clears it, and ends with its
+    one ``rendered`` line on stdout; with ``--quiet`` stderr stays empty, and so it does for work
+    shorter than the delay."""
+    from texrelief import cli
+    p = small_scene(tmp_path)  # 3 cameras
+    monkeypatch.setattr(cli, "BAR_DELAY_S", 0)
+    assert cli.main(["render", str(p), "--out", str(tmp_path / "a")]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("rendered 3 views in") and len(out.strip().splitlines()) == 1
+    assert "render:" in err and "/3 [" in err and "view/s" in err, err
+    assert "write:" in err and "/4 [" in err and "file/s" in err, err  # 3 PNGs + buffers.npz
+    assert sorted(os.listdir(tmp_path / "a")) == ["buffers.npz", "rgb_0000.png", "rgb_0001.png", "rgb_0002.png"]
+    bars = []  # what each bar was told (tqdm draws at most every 0.1 s: the counts, not the drawing)
+
+    class Bar:
+        def __init__(self, args, total, desc, unit):
+            self.total, self.desc, self.n, self.closed = total, desc, 0, False
+            bars.append(self)
+
+        def update(self, k):
+            self.n += k
+
+        def close(self):
+            self.closed = True
+    monkeypatch.setattr(cli, "_bar", Bar)
+    assert cli.main(["render", str(p), "--out", str(tmp_path / "a2"), "--batch", "1"]) == 0
+    capsys.readouterr()
+    assert [(b.desc, b.total, b.n, b.closed) for b in bars] == [("render", 3, 3, True), ("write", 4, 4, True)]
+    monkeypatch.undo()
+    monkeypatch.setattr(cli, "BAR_DELAY_S", 0)
+    assert cli.main(["render", str(p), "--out", str(tmp_path / "b"), "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("rendered 3 views in") and err == ""
+    monkeypatch.setattr(cli, "BAR_DELAY_S", 1e6)
+    assert cli.main(["render", str(p), "--out", str(tmp_path / "c")]) == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_render_says_it_compiles_first(tmp_path, monkeypatch, capsys):
+    """With ``--compile`` a note on stderr says the first compiled call takes a while (none with
+    ``--quiet``); the renders themselves are recorded here, nothing compiled."""
+    import importlib
+
+    from texrelief import cli
+    rm = importlib.import_module("texrelief.render")
+    real = rm.render
+    calls = []
+
+    def recorded(scene, cams, **kw):
+        calls.append(kw.get("compile"))
+        return real(scene, cams, **dict(kw, compile=False))
+    monkeypatch.setattr(rm, "render", recorded)
+    p = small_scene(tmp_path)
+    assert cli.main(["render", str(p), "--out", str(tmp_path / "a"), "--compile"]) == 0
+    err = capsys.readouterr().err
+    assert "compiling" in err and "10-60 s" in err and calls and all(calls)
+    assert cli.main(["render", str(p), "--out", str(tmp_path / "b"), "--compile", "--quiet"]) == 0
+    assert capsys.readouterr().err == ""

@@ -71,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
                         "the views are split into chunks to fit, or the command says what to lower")
     r.add_argument("--compile", action="store_true",
                    help="run the hot stages through torch.compile (faster after a first call of 10-60 s)")
+    r.add_argument("--quiet", action="store_true",
+                   help="no progress bars (drawn on stderr for a render or a writing that lasts over a second) "
+                        "nor notes on stderr")
     r.set_defaults(func=_render)
     import importlib
     for mod in SUBCOMMAND_MODULES:  # each adds its own sub-command: add_cli(subparsers)
@@ -135,6 +138,17 @@ def parse_size(text: str, where: str = "--max-memory") -> int:
 device_from_name = _device
 
 
+#: seconds a piece of work of ``texrelief render`` lasts before its progress bar is drawn
+BAR_DELAY_S = 1.0
+
+
+def _bar(args, **kwargs):
+    """A progress bar on stderr (``texrelief._progress``), drawn once the work has lasted
+    :data:`BAR_DELAY_S`; none with ``--quiet``. Cleared when closed."""
+    from ._progress import progress_bar
+    return progress_bar(auto=False, disable=args.quiet, delay=BAR_DELAY_S, leave=False, dynamic_ncols=True, **kwargs)
+
+
 def _render(args) -> int:
     import torch
 
@@ -163,6 +177,9 @@ def _render(args) -> int:
     from .render import available_memory
     budget = parse_size(args.max_memory) if args.max_memory else available_memory(device) // 2
     compile_s = None
+    if args.compile and not args.quiet:
+        print("texrelief render: compiling the hot stages first (10-60 s the first time on a machine; "
+              "Inductor keeps them on disk for later runs)", file=sys.stderr, flush=True)
     if args.compile:  # compile on two views, then on up to 16 (torch.compile specialises sizes of 1 and
         t0 = time.perf_counter()  # sizes that happen to be equal; more views reach more code paths, each
         for k in sorted({2, min(len(cams), 16)}):  # compiled on first use), so the line below times the rendering
@@ -170,20 +187,30 @@ def _render(args) -> int:
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         compile_s = time.perf_counter() - t0
+    n = len(cams)
+    # bars only for work that lasts (tqdm's delay): a default render is over in ~0.1 s
+    bar = _bar(args, total=n, desc="render", unit="view")
     t0 = time.perf_counter()
-    res = render(scene, cams, batch_size=args.batch, max_memory=budget, compile=args.compile, outputs=NPZ_OUTPUTS)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    dt = time.perf_counter() - t0
+    try:
+        res = render(scene, cams, batch_size=args.batch, max_memory=budget, compile=args.compile,
+                     outputs=NPZ_OUTPUTS, progress=lambda done, total: bar.update(done - bar.n))
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        dt = time.perf_counter() - t0
+    finally:
+        bar.close()
     with atomic_dir(args.out) as tmp:
-        write_result(tmp, res)
+        bar = _bar(args, total=n + 1, desc="write", unit="file")
+        try:
+            write_result(tmp, res, progress=lambda done, total: bar.update(done - bar.n))
+        finally:
+            bar.close()
         if d is not None or args.contact_sheet:
             rgb = res.rgb.permute(0, 2, 3, 1).cpu().double().numpy()
             write_png(os.path.join(tmp, "contact_sheet.png"), contact_sheet(list(rgb)))
         if d is not None:
             with open(os.path.join(tmp, "scene.json"), "w") as f:
                 json.dump(d, f, indent=2)
-    n = len(cams)
     print(f"rendered {n} views in {dt:.3f} s ({1000 * dt / n:.1f} ms/view)"
           + (f" after {compile_s:.1f} s of compilation" if compile_s is not None else ""))
     return 0

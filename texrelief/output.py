@@ -50,18 +50,24 @@ def side_by_side(images, gap: int = 4) -> np.ndarray:
     return contact_sheet(images, cols=len(images), gap=gap)
 
 
-def write_result(out_dir, result, stem: str = "rgb", npz: bool = True) -> list:
-    """Write ``rgb_0000.png``... and ``buffers.npz`` of a :class:`RenderResult` into ``out_dir``."""
+def write_result(out_dir, result, stem: str = "rgb", npz: bool = True, progress=None) -> list:
+    """Write ``rgb_0000.png``... and ``buffers.npz`` of a :class:`RenderResult` into ``out_dir``
+    (``progress``: optional callable ``progress(files_written, files)``, called after each file)."""
     files = []
     rgb = result.rgb.permute(0, 2, 3, 1).detach().to("cpu").double().numpy()
+    total = rgb.shape[0] + int(npz)
     for i in range(rgb.shape[0]):
         p = os.path.join(out_dir, f"{stem}_{i:04d}.png")
         write_png(p, rgb[i])
         files.append(p)
+        if progress is not None:
+            progress(len(files), total)
     if npz:
         p = os.path.join(out_dir, "buffers.npz")
         np.savez(p, **result.numpy_buffers())
         files.append(p)
+        if progress is not None:
+            progress(len(files), total)
     return files
 
 
