@@ -95,7 +95,7 @@ def main():
         print(f"surface   {t:8.2f} ms/view   ({surf.index.numel() / nv:.0f} drawn pixels per view)")
         t, out = median_ms(lambda: shade(scene, prep, cams, surf, sl), nv)
         print(f"shade     {t:8.2f} ms/view")
-        t, _ = median_ms(lambda: _assemble(scene, surf, out, None), nv)
+        t, _ = median_ms(lambda: _assemble(scene, [surf, out], None), nv)
         print(f"assemble  {t:8.2f} ms/view")
     t, _ = median_ms(lambda: render(scene, cams, compile=args.compile), nv)
     print(f"render    {t:8.2f} ms/view   ({'compiled' if args.compile else 'eager'}, {args.threads} thread(s))")

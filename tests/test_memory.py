@@ -144,3 +144,65 @@ def _status(key):
             if line.startswith(key):
                 return int(line.split()[1]) * 1024
     pytest.skip("no /proc/self/status")
+
+
+def test_a_chunk_frees_its_sources_as_its_images_are_written(monkeypatch):
+    """A chunk's drawn-pixel sources (the surface's attributes, the shading's results) are freed
+    while its images are written, each once it is scattered: when an image is allocated, the
+    sources of the images written before it, the z-buffer and the surface's attributes that are no
+    image (triangle ids, barycentrics) are gone. (The 10000x10000 grid's peak held: 1.85x -> 1.49x its
+    buffers + maps.) The images are those of a render that keeps every source (keep_gbuffer)."""
+    import gc
+    import weakref
+    rm = sys.modules["texrelief.render"]
+    gbm = sys.modules["texrelief.gbuffer"]
+    scene = Scene(material=Material.preset("bricks", size=32), grid=16)
+    cams = Cameras.orbit(3, width=40, height=32)
+    refs, seen = {}, []
+    real_surface, real_shade, real_new = gbm.grid_surface, rm.shade, rm._new_image
+
+    def surface(hf, vn, cams_, zbuf, **kw):
+        refs["zbuf"] = weakref.ref(zbuf)
+        s = real_surface(hf, vn, cams_, zbuf, **kw)
+        for name in ("tri_id", "bary", "position", "depth"):
+            refs[name] = weakref.ref(getattr(s, name))
+        return s
+
+    def shade(scene_, prep, cams_, surf, sl):
+        out = real_shade(scene_, prep, cams_, surf, sl)
+        for name in ("rgb", "normal"):
+            refs[name] = weakref.ref(out[name])
+        return out
+
+    def new_image(name, *a):
+        gc.collect()
+        seen.append((name, {k: r() is None for k, r in refs.items()}))
+        return real_new(name, *a)
+    monkeypatch.setattr(rm, "grid_surface", surface)
+    monkeypatch.setattr(rm, "shade", shade)
+    monkeypatch.setattr(rm, "_new_image", new_image)
+    got = render(scene, cams, batch_size=3)  # one chunk: its images are allocated in _assemble
+    monkeypatch.undo()
+    freed = dict(seen)
+    assert [n for n, _ in seen][:4] == ["rgb", "position", "normal", "uv"], seen
+    assert all(freed["rgb"][k] for k in ("zbuf", "tri_id", "bary")), freed["rgb"]
+    assert not freed["rgb"]["rgb"] and not freed["rgb"]["position"]  # (its own source: still needed)
+    assert freed["position"]["rgb"] and not freed["position"]["position"]
+    assert freed["normal"]["position"] and freed["uv"]["normal"]
+    assert freed["ao"]["depth"]  # (depth comes before ao)
+    want = render(scene, cams, batch_size=3, keep_gbuffer=True)
+    for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao", "coverage"):
+        assert torch.equal(getattr(got, f), getattr(want, f)), f
+
+
+def test_a_one_view_chunk_is_a_view_of_a_batched_chunk_bit_for_bit():
+    """Eager, a chunk whose pixels are all one view's broadcasts that view's camera constants to its
+    pixels instead of copying them (12 floats a pixel: the 10000x10000 grid's surface pass 42.7 ->
+    34.2 MiB held); its images are exactly that view's in a chunk of several views."""
+    scene = Scene(material=Material.preset("stones", size=32), grid=24)
+    cams = Cameras.orbit(3, width=48, height=40)
+    batched = render(scene, cams, batch_size=3)
+    for v in range(3):
+        one = render(scene, cams[v:v + 1], batch_size=1)
+        for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
+            assert torch.equal(getattr(one, f)[0], getattr(batched, f)[v]), (v, f)

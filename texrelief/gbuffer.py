@@ -132,11 +132,18 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     tx = ty * (w / h)
     # per-view constants, one row each, repeated over the view's pixels (contiguous runs: no gather)
     per_view = torch.cat([cams.eye, tx[:, None] * right, ty[:, None] * up, -back], 1)
-    pv = per_pixel(per_view, counts).t()
+    drawn_views = [v for v, k in enumerate(counts) if k]
+    if len(drawn_views) == 1 and not _compile.enabled():
+        # eager, pixels of one view (a large view's chunk): its constants broadcast, not copied to
+        # every pixel (12 floats a pixel; compiled, a broadcast input would be another variant)
+        pv = per_view[drawn_views[0], :, None].expand(-1, index.numel())
+    else:
+        pv = per_pixel(per_view, counts).t()
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
     # the two halves of the keys: triangle id and the rasterizer's depth bits
     tid, zbits = key & 0xFFFFFFFF, key >> 32
+    del key
     yc = vc = None
     if hf.lazy:  # no stored heights: sampled at the drawn triangles' corners (v00, v01, v10, v11)
         q = tid >> 1
@@ -147,7 +154,8 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
             cn = hf.corner_normals(i, j, counts)
             odd = (tid & 1).bool()[:, None]
             vc = torch.stack([torch.where(odd, cn[1], cn[0]), torch.where(odd, cn[3], cn[1]), cn[2]])
-            del cn
+            del cn, odd
+        del q, i, j  # (not held through the surface pass)
     if _compile.int32_on_cpu(zbuf.device, zbuf.numel(), hf.num_vertices, 2 * hf.n * hf.n):  # compiled, CPU: int32
         index, view, tid, zbits = (x.to(torch.int32) for x in (index, view, tid, zbits))
     yf = None if hf.lazy else hf.y.reshape(-1)

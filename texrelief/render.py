@@ -512,9 +512,12 @@ def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_
     if zbuf is None:
         zbuf = rasterize_grid(hf, cams)
     surf = grid_surface(hf, vn, cams, zbuf, derivatives=scene.filtering != "bilinear", lazy_normals=prep.lazy_normals)
+    del zbuf  # (drawn here: not held through the shading)
     out = shade(scene, prep, cams, surf, sl)
     gb = GBuffer.from_surface(surf) if keep_gbuffer else None
-    return _assemble(scene, surf, out, gb, fields, dest)
+    parts = [surf, out]
+    del surf, out  # _assemble holds the only references: it frees each source once it is scattered
+    return _assemble(scene, parts, gb, fields, dest)
 
 
 def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice) -> dict:
@@ -571,23 +574,33 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     return {"rgb": rgb, "uv": uv, "normal": n, "albedo": albedo, "ao": ao, "keep": keep}
 
 
-def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(_FIELDS),
+def _assemble(scene: Scene, parts: list, gb, fields: tuple = tuple(_FIELDS),
               dest: dict | None = None) -> RenderResult:
     """Scatter the drawn pixels' results into the ``(B, C, H, W)`` images ``fields`` (background
-    elsewhere), into the tensors of ``dest`` when given."""
+    elsewhere), into the tensors of ``dest`` when given.
+
+    ``parts`` is ``[surface, shade()'s results]``, emptied here: where the caller keeps no other
+    reference, each source is freed once it is scattered (and the surface's attributes that are no
+    image at once), so the sources and the new images are not all held together (the 10000x10000
+    grid, one 512x512 view: the render's peak then came here, 1.85x its buffers + maps, before)."""
+    surf, out = parts
+    parts.clear()
     b, h, w = surf.shape
     index, view, depth, pos = surf.index, surf.view, surf.depth, surf.position
+    dt = depth.dtype
+    del surf  # (its triangle ids, barycentrics and uv derivatives with it)
     keep = out["keep"]
     vals = {"rgb": out["rgb"], "position": pos, "normal": out["normal"], "uv": out["uv"], "albedo": out["albedo"],
             "depth": depth[:, None], "ao": out["ao"]}
     vals = {k: v for k, v in vals.items() if k in fields}
+    del out, depth, pos
     gone = None  # the discarded pixels (parallax's discard): written, then given the background again
     if keep is not None:
         gone = (~keep).nonzero()[:, 0]
         gone = (index.index_select(0, gone), view.index_select(0, gone)) if gone.numel() else None
     # (every pixel scattered, then the few discarded ones overwritten: gathering the kept rows of
     # every buffer first cost ~0.5 ms per view and did not share the work among threads)
-    dev, dt = depth.device, depth.dtype
+    dev = index.device
     hw = h * w
     dest = dest or {}
     images = {}
@@ -601,7 +614,8 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(
         if at is None:
             at = cache[nc] = pix if nc == 1 else torch.add(pix, views, alpha=(nc - 1) * hw)
         return at
-    for name, v in vals.items():
+    for name in list(vals):
+        v = vals.pop(name)  # (the last reference, where the caller keeps none: freed after its scatter)
         img = dest.get(name)
         if img is None:
             img = _new_image(name, b, h, w, dt, dev)
@@ -621,6 +635,7 @@ def _assemble(scene: Scene, surf: Surface, out: dict, gb, fields: tuple = tuple(
             for k in range(nc):
                 flat[k * hw:].scatter_(0, back, float(scene.background[k]) if name == "rgb" else 0.0)
         images[name] = img
+        del v, planar  # (not held while the next image is allocated)
     mask = dest.get("mask")
     mask = torch.zeros(b, h, w, dtype=torch.bool, device=dev) if mask is None else mask.fill_(False)
     mask.view(-1).scatter_(0, index, torch.ones_like(index, dtype=torch.bool))  # (2.5x faster than index_fill_)
