@@ -111,3 +111,10 @@ def test_the_command_refuses_a_bad_switch_before_any_work(tmp_path):
     assert r.returncode == 2, r.stderr
     assert "TEXRELIEF_TUNE_ALLOCATOR" in r.stderr and "'maybe'" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "out").exists()
+    env = dict(os.environ, TEXRELIEF_DYNAMIC_THREADS="sometimes")
+    r = subprocess.run([sys.executable, "-m", "texrelief", "render", "--out", str(tmp_path / "out"), "--compile"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()  # refused in one line, before the compile note
+    assert len(lines) == 1 and "TEXRELIEF_DYNAMIC_THREADS" in lines[0] and "'sometimes'" in lines[0], r.stderr
+    assert not (tmp_path / "out").exists()

@@ -177,6 +177,9 @@ def _render(args) -> int:
     from .render import available_memory
     budget = parse_size(args.max_memory) if args.max_memory else available_memory(device) // 2
     compile_s = None
+    if args.compile:
+        from ._compile import dynamic_threads
+        dynamic_threads()  # (its switch refused here, before the note and any work, when it is not on/off)
     if args.compile and not args.quiet:
         print("texrelief render: compiling the hot stages first (10-60 s the first time on a machine; "
               "Inductor keeps them on disk for later runs)", file=sys.stderr, flush=True)
