@@ -206,3 +206,33 @@ def test_a_one_view_chunk_is_a_view_of_a_batched_chunk_bit_for_bit():
         one = render(scene, cams[v:v + 1], batch_size=1)
         for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
             assert torch.equal(getattr(one, f)[0], getattr(batched, f)[v]), (v, f)
+
+
+@pytest.mark.parametrize("samples", [1, 4])
+def test_the_gbuffer_is_the_drawn_pixels_scattered_into_each_buffer(samples):
+    """``keep_gbuffer``: each buffer is its background (0, -1 for tri_id, False for mask) with the
+    surface's drawn pixels written at their index, against a brute-force ``out[index] = value`` from
+    the same surface; and chunked into the render's G-buffer (written into its slices) it is the
+    one-chunk render's, bit for bit."""
+    from texrelief.gbuffer import GBuffer, grid_surface
+    from texrelief.grid import make_heightfield
+    from texrelief.raster import rasterize_grid
+    from texrelief.sampling import prepare
+    mat = Material.preset("stones", size=32)
+    cams = Cameras.orbit(3, width=40, height=32)
+    hf = make_heightfield(12, prepare(mat.height), 0.1)
+    s = grid_surface(hf, None, cams, rasterize_grid(hf, cams))
+    gb = GBuffer.from_surface(s)
+    n = 3 * 32 * 40
+    for name, fill in (("mask", False), ("depth", 0), ("position", 0), ("uv", 0), ("normal", 0), ("tri_id", -1),
+                       ("bary", 0)):
+        src = torch.ones_like(s.index, dtype=torch.bool) if name == "mask" else getattr(s, name)
+        want = torch.full((n,) + tuple(src.shape[1:]), fill, dtype=src.dtype)
+        want[s.index] = src
+        got = getattr(gb, name)
+        assert got.shape[:3] == (3, 32, 40) and torch.equal(got.reshape(want.shape), want), name
+    scene = Scene(material=mat, grid=12, samples=samples)
+    one = render(scene, cams, batch_size=3, keep_gbuffer=True).gbuffer
+    chunked = render(scene, cams, batch_size=1, keep_gbuffer=True).gbuffer
+    for name in GBuffer.CHANNELS:
+        assert torch.equal(getattr(one, name), getattr(chunked, name)), name

@@ -77,21 +77,45 @@ class GBuffer:
     tri_id: torch.Tensor
     bary: torch.Tensor
 
+    #: channels of each buffer (0: a ``(B, H, W)`` buffer) and its dtype, None: the surface's
+    CHANNELS = {"mask": (0, torch.bool), "depth": (0, None), "position": (3, None), "uv": (2, None),
+                "normal": (3, None), "tri_id": (0, torch.int64), "bary": (3, None)}
+
     @staticmethod
-    def from_surface(s: Surface) -> "GBuffer":
+    def empty(b: int, h: int, w: int, dtype, device) -> dict:
+        """Uninitialised buffers of B views, by name, to fill with :meth:`from_surface` (``dest``)."""
+        return {k: torch.empty((b, h, w) + ((c,) if c else ()), dtype=t or dtype, device=device)
+                for k, (c, t) in GBuffer.CHANNELS.items()}
+
+    @staticmethod
+    def from_surface(s: Surface, dest: dict | None = None) -> "GBuffer":
+        """The G-buffer of a surface's drawn pixels (0, -1 for ``tri_id``, where none is drawn),
+        written into the tensors of ``dest`` (:meth:`empty`'s) when given: each buffer filled, then
+        each channel of the drawn pixels scattered (a write per value, as the images are)."""
         b, h, w = s.shape
         dev = s.depth.device
+        dest = dest or {}
+        at = {}
 
-        def img(v, c=None, fill=0):
-            shape = (b * h * w,) if c is None else (b * h * w, c)
-            out = torch.full(shape, fill, dtype=v.dtype, device=dev)
-            out[s.index] = v
-            return out.view(b, h, w) if c is None else out.view(b, h, w, c)
+        def img(name, v, fill=0):
+            c = GBuffer.CHANNELS[name][0]
+            out = dest.get(name)
+            if out is None:
+                out = torch.empty((b, h, w) + ((c,) if c else ()), dtype=v.dtype, device=dev)
+            out.fill_(fill)
+            flat = out.view(-1)
+            if not c:
+                flat.scatter_(0, s.index, v)
+                return out
+            if c not in at:
+                at[c] = s.index * c  # channel k of pixel p: p c + k
+            for k in range(c):
+                flat[k:].scatter_(0, at[c], v[:, k])
+            return out
 
-        mask = torch.zeros(b * h * w, dtype=torch.bool, device=dev)
-        mask[s.index] = True
-        return GBuffer(mask=mask.view(b, h, w), depth=img(s.depth), position=img(s.position, 3), uv=img(s.uv, 2),
-                       normal=img(s.normal, 3), tri_id=img(s.tri_id, fill=-1), bary=img(s.bary, 3))
+        return GBuffer(mask=img("mask", torch.ones_like(s.index, dtype=torch.bool), False), depth=img("depth", s.depth),
+                       position=img("position", s.position), uv=img("uv", s.uv), normal=img("normal", s.normal),
+                       tri_id=img("tri_id", s.tri_id, -1), bary=img("bary", s.bary))
 
 
 def per_pixel(table: torch.Tensor, counts: list) -> torch.Tensor:

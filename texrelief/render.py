@@ -361,20 +361,17 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
                 # (benchmarks/test_memory_bench.py's live_ratio), the speed the same
                 out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
             dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
-            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest, zbuf)
+            if keep_gbuffer and gb is None:  # (the whole G-buffer too, each chunk written into its slice)
+                gb = GBuffer.empty(b, cameras.height, cameras.width, dtype, device)
+            gb_dest = {k: t[sl] for k, t in gb.items()} if keep_gbuffer else None
+            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest, zbuf, gb_dest)
             if dest is None:
                 for f in fields:
                     out[f][sl] = getattr(part, f)
-            if keep_gbuffer:
-                if gb is None:
-                    parts = {k: getattr(part.gbuffer, k) for k in GBuffer.__dataclass_fields__}
-                    gb = {k: t.new_empty((b,) + tuple(t.shape[1:])) for k, t in parts.items()}
-                for k in gb:
-                    gb[k][sl] = getattr(part.gbuffer, k)
             del part
             if progress is not None:
                 progress(sl.stop, b)
-    return RenderResult(**out, gbuffer=GBuffer(**gb) if keep_gbuffer else None)
+    return RenderResult(**out, gbuffer=GBuffer(**gb) if keep_gbuffer else None)  # (gb: GBuffer.empty's, filled)
 
 
 #: the image fields of a RenderResult and their channels (0: a (B, H, W) image)
@@ -429,19 +426,22 @@ def sample_offsets(samples: int) -> list:
 
 
 def _render_samples(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool,
-                    fields: tuple, dest: dict | None = None, zbuf: torch.Tensor | None = None) -> RenderResult:
+                    fields: tuple, dest: dict | None = None, zbuf: torch.Tensor | None = None,
+                    gb_dest: dict | None = None) -> RenderResult:
     """One chunk of views, box-filtering ``scene.samples`` samples per pixel (one sample: the
     images are written into ``dest`` when given, and ``zbuf``, when given, is the chunk's
-    z-buffer, drawn ahead); the buffers ``fields`` (see :func:`_outputs`)."""
+    z-buffer, drawn ahead); the buffers ``fields`` (see :func:`_outputs`). With ``keep_gbuffer``,
+    the G-buffer (of the first sample) is written into ``gb_dest`` when given."""
     offs = sample_offsets(scene.samples)
     if len(offs) == 1:
-        return _render_chunk(scene, prep, cams, sl, keep_gbuffer, fields, dest, zbuf)
+        return _render_chunk(scene, prep, cams, sl, keep_gbuffer, fields, dest, zbuf, gb_dest)
     acc = None
     gb = None
     means = [f for f in fields if f not in ("rgb", "mask", "coverage")]  # averaged over the drawn samples
     per_sample = tuple(f for f in fields if f != "coverage")  # coverage comes from the masks
     for k, (dx, dy) in enumerate(offs):
-        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, keep_gbuffer and k == 0, per_sample)
+        r = _render_chunk(scene, prep, cams.with_pixel_offset(dx, dy), sl, keep_gbuffer and k == 0, per_sample,
+                          gb_dest=gb_dest)
         gb = r.gbuffer if k == 0 else gb
         m = r.mask.to(r.rgb.dtype)
         cur = {"rgb": r.rgb, "cov": m, **{f: getattr(r, f) for f in means}}  # zero where not drawn
@@ -506,7 +506,7 @@ def _rasterize_views(prep: _Prepared, cams: Cameras, sl: slice, chunks: int) -> 
 
 
 def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_gbuffer: bool, fields: tuple,
-                  dest: dict | None = None, zbuf: torch.Tensor | None = None) -> RenderResult:
+                  dest: dict | None = None, zbuf: torch.Tensor | None = None, gb_dest: dict | None = None) -> RenderResult:
     hf = prep.heightfield(sl)
     vn = prep.vnormals[sl] if (prep.vnormals is not None and prep.vnormals.shape[0] > 1) else prep.vnormals
     if zbuf is None:
@@ -514,7 +514,7 @@ def _render_chunk(scene: Scene, prep: _Prepared, cams: Cameras, sl: slice, keep_
     surf = grid_surface(hf, vn, cams, zbuf, derivatives=scene.filtering != "bilinear", lazy_normals=prep.lazy_normals)
     del zbuf  # (drawn here: not held through the shading)
     out = shade(scene, prep, cams, surf, sl)
-    gb = GBuffer.from_surface(surf) if keep_gbuffer else None
+    gb = GBuffer.from_surface(surf, gb_dest) if keep_gbuffer else None
     parts = [surf, out]
     del surf, out  # _assemble holds the only references: it frees each source once it is scattered
     return _assemble(scene, parts, gb, fields, dest)
