@@ -446,3 +446,31 @@ def test_class_order_is_the_stable_argsort(n):
     key = cls.to(torch.int64)[got] * (n + 1) + got
     assert got.shape == (n,) and (key[1:] > key[:-1]).all()
     assert torch.equal(torch.sort(got).values, torch.arange(n))
+
+
+@pytest.mark.parametrize("grad_mode", ["grad", "no_grad", "inference_mode"])
+def test_z_buffers_are_ordinary_tensors_and_barycentrics_keep_their_gradient(grad_mode):
+    """Both rasterizers draw their z-buffer under ``torch.inference_mode`` (no gradient reaches an
+    integer buffer), whatever mode the caller is in: what they return must still be ordinary
+    tensors (writable in place outside inference mode, savable for backward), the same in every
+    mode, and the generic path's barycentrics keep their gradient to the vertices (checked
+    against finite differences)."""
+    import contextlib
+    ctx = {"grad": contextlib.nullcontext, "no_grad": torch.no_grad, "inference_mode": torch.inference_mode}[grad_mode]
+    cams = Cameras.look_at((0.3, 2.0, 1.7), (0, 0, 0), fov_y=50, width=13, height=11, dtype=torch.float64)
+    hf = Heightfield(6, (0.1 * torch.rand(1, 7, 7, dtype=torch.float64)).requires_grad_())
+    tri = torch.tensor([[-0.9, 0.1, -0.7], [0.8, -0.2, -0.4], [0.1, 0.3, 0.95]], dtype=torch.float64)
+    faces = torch.tensor([[0, 1, 2]])
+    with ctx():
+        z = _zbuffer_grid(hf, cams)
+        frags = rasterize(tri, faces, cams)
+    want_z = _zbuffer_grid(hf.__class__(6, hf.y.detach()), cams)
+    if grad_mode != "inference_mode":  # (tensors made in inference mode are inference tensors: the caller's choice)
+        assert not z.is_inference() and not frags.tri_id.is_inference() and not frags.bary.is_inference()
+        z.add_(0)  # in place, outside inference mode
+    assert torch.equal(z, want_z) and bool((z != z.max()).any())  # something drawn, the same in every mode
+    v = tri.clone().requires_grad_()
+    w = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    covered = rasterize(v, faces, cams).mask
+    assert int(covered.sum()) > 10
+    assert torch.autograd.gradcheck(lambda v: (rasterize(v, faces, cams).bary * w).sum(-1)[covered], (v,))

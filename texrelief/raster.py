@@ -614,10 +614,22 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
     quad-views (default: see :data:`QUADS_PER_BLOCK`).
     """
     b, h, w = len(cameras), cameras.height, cameras.width
-    triangles_per_block = triangles_per_block or _triangles_per_block(hf.device)
-    mats = cameras.full_matrix().to(hf.dtype)
     if zbuf is None:
         zbuf = new_zbuffer(b, h, w, hf.device)
+    # no gradient reaches an integer z-buffer, so it is drawn in inference mode: each of its
+    # many small ops skips autograd's and the version counters' dispatch. The z-buffer itself is made outside
+    # it, an ordinary tensor drawn in place. Whole renders (compare_commits.py, one thread, AMD): the
+    # default scene x0.963 (16 views) / x0.938 (1 view) eager, x0.971 / x0.978 compiled; the
+    # 1000x1000 grid (4 views at 512x512) x0.937 eager
+    with torch.inference_mode():
+        _rasterize_grid(hf, cameras, zbuf, triangles_per_block or _triangles_per_block(hf.device), quads_per_block)
+    return zbuf
+
+
+def _rasterize_grid(hf: Heightfield, cameras, zbuf: torch.Tensor, triangles_per_block: int,
+                    quads_per_block: int | None) -> None:
+    b, h, w = len(cameras), cameras.height, cameras.width
+    mats = cameras.full_matrix().to(hf.dtype)
     n = hf.n
     max_rows = max(1, (quads_per_block or _quads_per_block(hf.device)) // max(1, n * b))
     rows = max(1, min(max_rows, triangles_per_block // max(1, 2 * n * b)))
@@ -650,7 +662,6 @@ def rasterize_grid(hf: Heightfield, cameras, triangles_per_block: int | None = N
         # next block: about triangles_per_block survivors at this block's keep rate (fine grids keep few)
         rate = kept / (2.0 * b * (r1 - r0) * n)
         rows = max(1, min(max_rows, int(triangles_per_block / max(rate, 1e-3) // (2 * n * b))))
-    return zbuf
 
 
 def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: int, h: int, w: int,
@@ -912,9 +923,10 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, cameras, triangle_chunk:
     vh = torch.cat([verts, torch.ones_like(verts[..., :1])], -1)  # (Bv, V, 4)
     clip = torch.einsum("bij,bvj->bvi", mats[:, [0, 1, 3]], vh.expand(b, -1, -1))  # (B, V, 3)
     zbuf = new_zbuffer(b, h, w, verts.device)
-    for f0 in range(0, faces.shape[0], triangle_chunk):
-        f = faces[f0:f0 + triangle_chunk]
-        rasterize_clip(clip[:, f], h, w, zbuf, id_offset=f0)
+    with torch.inference_mode():  # (see rasterize_grid; the barycentrics below keep their gradient)
+        for f0 in range(0, faces.shape[0], triangle_chunk):
+            f = faces[f0:f0 + triangle_chunk]
+            rasterize_clip(clip[:, f], h, w, zbuf, id_offset=f0)
     tid, mask = resolve(zbuf, b, h, w)
     safe = tid.clamp(min=0)
     tri = torch.gather(clip, 1, faces[safe.view(b, -1)].view(b, -1, 1).expand(-1, -1, 3)).view(b, h, w, 3, 3)
