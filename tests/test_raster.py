@@ -474,3 +474,64 @@ def test_z_buffers_are_ordinary_tensors_and_barycentrics_keep_their_gradient(gra
     covered = rasterize(v, faces, cams).mask
     assert int(covered.sum()) > 10
     assert torch.autograd.gradcheck(lambda v: (rasterize(v, faces, cams).bary * w).sum(-1)[covered], (v,))
+
+
+def _merge_rare_plainly(order, counts):
+    """:func:`texrelief.raster._merge_rare`'s rule spelled out, class by class (the reference)."""
+    from texrelief.raster import _CLASS_AREA, _CROSS, _LARGE, _LEVELS, MIN_DENSE_CANDIDATES
+    top = len(_LEVELS)
+
+    def holds(t, c):  # t's blocks contain c's boxes, at most 4x the candidates
+        return t // top >= c // top and t % top >= c % top and _CLASS_AREA[t] <= 4 * _CLASS_AREA[c]
+    dense = [c for c in range(_LARGE) if counts[c]]
+    rare = [c for c in dense if counts[c] * _CLASS_AREA[c] < MIN_DENSE_CANDIDATES]
+    hosts = [c for c in dense if c not in rare]
+    target = {c: c for c in range(_LARGE + 1)}
+    left = []
+    for c in rare:
+        fits = [t for t in hosts if holds(t, c)]
+        if fits:
+            target[c] = min(fits, key=lambda t: _CLASS_AREA[t])
+        else:
+            left.append(c)
+    if left:
+        shared = max(c // top for c in left) * top + max(c % top for c in left)
+        for c in left:
+            target[c] = shared if holds(shared, c) else _LARGE
+    starts = [sum(counts[:c]) for c in range(len(counts) + 1)]
+    ids, new = [], [0] * len(counts)
+    for t in range(_LARGE + 1):
+        for c in range(_LARGE + 1):
+            if target[c] == t:
+                ids += order[starts[c]:starts[c + 1]].tolist()
+                new[t] += counts[c]
+    ids += order[starts[_CROSS]:starts[_CROSS + 1]].tolist()
+    new[_CROSS] = counts[_CROSS]
+    return ids, new
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_rare_classes_fold_as_the_rule_says(seed):
+    """The folding of rare dense classes (written for speed: a precomputed host list, the new order
+    cut into runs of the old) against the rule spelled out class by class, on random class sizes:
+    none rare, all rare, with and without boxes drawn pixel by pixel and near-plane crossings."""
+    from texrelief.raster import _CROSS, _DROPPED, _LARGE, MIN_DENSE_CANDIDATES, _merge_rare
+    g = torch.Generator().manual_seed(seed)
+    counts = [0] * (_DROPPED + 1)
+    populated = torch.randperm(_LARGE, generator=g)[:int(torch.randint(1, _LARGE, (), generator=g))].tolist()
+    big = MIN_DENSE_CANDIDATES if seed % 4 else 1  # every fourth case: every dense class rare or none
+    for c in populated:
+        counts[c] = int(torch.randint(1, 2 * big + 2 if seed % 8 else 4 * MIN_DENSE_CANDIDATES,
+                                      (), generator=g))
+    counts[_LARGE] = int(torch.randint(0, 3, (), generator=g)) * (seed % 3)
+    counts[_CROSS] = int(torch.randint(0, 4, (), generator=g)) * (seed % 2)
+    if seed == 0:  # only a few small boxes (1x1, 1x2, 2x1, 2x2 blocks), all rare: they share one block
+        counts = [0] * (_DROPPED + 1)
+        counts[0], counts[1], counts[8], counts[_CROSS] = 5, 3, 2, 1
+    kept = sum(counts[:_DROPPED])
+    order = torch.randperm(kept, generator=g)  # any triangle numbers, sorted by class in this order
+    got, new = _merge_rare(order, list(counts))
+    want, want_new = _merge_rare_plainly(order, counts)
+    assert got.tolist() == want and new == want_new and sum(new) == kept
+    if seed == 0:  # (the case is what it says: all drawn with the 2x2 class, crossings last)
+        assert new[9] == 10 and new[_CROSS] == 1 and sum(new) == 11

@@ -394,44 +394,66 @@ def _merge_rare(order: torch.Tensor, counts: list):
     to the smallest populated class whose blocks contain its boxes, if that at most quadruples
     its candidates; the rare classes left share the block containing all their boxes, under the
     same bound, or else go to ``_LARGE`` (enumerated pixel by pixel). Returns the new order and
-    counts (classes in the same order, each followed by those folded into it).
+    counts: the triangles grouped by the class they are drawn with, groups in class order, and
+    within a group by their own class (the crossings ``_CROSS`` last, as they were).
     """
-    top = len(_LEVELS)
     dense = [c for c in range(_LARGE) if counts[c]]
     rare = [c for c in dense if counts[c] * _CLASS_AREA[c] < MIN_DENSE_CANDIDATES]
     if not rare:
         return order, counts
-    hosts = [c for c in dense if c not in rare]
-
-    def holds(t, c):
-        return t // top >= c // top and t % top >= c % top and _CLASS_AREA[t] <= 4 * _CLASS_AREA[c]
-
+    hosts = set(dense).difference(rare)
     target = {c: c for c in hosts}
     left = []
-    for c in rare:
-        fits = [t for t in hosts if holds(t, c)]
-        if fits:
-            target[c] = min(fits, key=lambda t: _CLASS_AREA[t])
-        else:
+    for c in rare:  # (the smallest host, the first in class order among equal areas)
+        t = next((t for t in _HOSTS_BY_AREA[c] if t in hosts), None)
+        if t is None:
             left.append(c)
+        else:
+            target[c] = t
     if left:
+        top = len(_LEVELS)
         shared = max(c // top for c in left) * top + max(c % top for c in left)
         for c in left:
-            target[c] = shared if holds(shared, c) else _LARGE
+            target[c] = shared if _holds(shared, c) else _LARGE
     target[_LARGE] = _LARGE
+    folded = [[] for _ in range(_LARGE + 1)]  # each target's classes, in class order
+    for c in sorted(target):
+        folded[target[c]].append(c)
     starts = [0]
     for cnt in counts:
         starts.append(starts[-1] + cnt)
-    pieces, new = [], [0] * len(counts)
-    for t in range(_LARGE + 1):
-        for c in sorted(c for c, to in target.items() if to == t):
+    # the new order as runs of the old one: consecutive classes that stay consecutive are one slice
+    # (Python-side, this was ~230 us a block, one view of the default scene, with a dict scan per
+    # class and a slice per class)
+    runs, new = [], [0] * len(counts)
+    for t, cs in enumerate(folded):
+        for c in cs:
             if counts[c]:
-                pieces.append(order[starts[c]:starts[c + 1]])
                 new[t] += counts[c]
+                if runs and runs[-1][1] == starts[c]:
+                    runs[-1][1] = starts[c + 1]
+                else:
+                    runs.append([starts[c], starts[c + 1]])
     if counts[_CROSS]:
-        pieces.append(order[starts[_CROSS]:starts[_CROSS + 1]])
         new[_CROSS] = counts[_CROSS]
-    return torch.cat(pieces), new
+        if runs and runs[-1][1] == starts[_CROSS]:
+            runs[-1][1] = starts[_CROSS + 1]
+        else:
+            runs.append([starts[_CROSS], starts[_CROSS + 1]])
+    pieces = [order[a:b] for a, b in runs]
+    return (pieces[0] if len(pieces) == 1 else torch.cat(pieces)), new
+
+
+def _holds(t: int, c: int) -> bool:
+    """Whether dense class ``t``'s blocks contain class ``c``'s boxes, at most 4x its candidates."""
+    top = len(_LEVELS)
+    return t // top >= c // top and t % top >= c % top and _CLASS_AREA[t] <= 4 * _CLASS_AREA[c]
+
+
+#: for each dense class, the classes that can take it in (:func:`_holds`), smallest first (ties in
+#: class order)
+_HOSTS_BY_AREA = [sorted((t for t in range(_LARGE) if _holds(t, c)), key=lambda t: (_CLASS_AREA[t], t))
+                  for c in range(_LARGE)]
 
 
 def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: torch.Tensor,
