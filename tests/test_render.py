@@ -469,6 +469,46 @@ def test_cameras_iterate_and_index_like_a_sequence():
     assert torch.equal(cams[[2, 0]].eye, cams.eye[[2, 0]]) and len(cams[1:]) == 2
 
 
+def test_derived_cameras_equal_checked_ones_and_are_checked_where_they_can_turn_invalid(monkeypatch):
+    """Views taken from checked cameras (a slice, indices, the same values on a device, another pixel
+    offset) are not checked again, and are the cameras a full construction gives; an empty
+    selection, and a dtype change that rounds a value to infinity, are still refused; a render of
+    cameras already on its device and dtype checks none (each check is ~25 tensor ops)."""
+    from dataclasses import fields
+
+    from texrelief import TexreliefError
+    cams = Cameras.orbit(4, elevation=(10.0, 30.0, 50.0, 70.0), width=12, height=8, dtype=torch.float64)
+
+    def checked(c):  # the same fields through the checking constructor
+        return Cameras(c.eye, c.target, c.up, c.fov_y, c.width, c.height, c.pixel_offset)
+    for got, want in ((cams[1:3], (cams.eye[1:3], cams.fov_y[1:3])), (cams[[3, 0]], (cams.eye[[3, 0]], cams.fov_y[[3, 0]])),
+                      (cams[torch.tensor([2])], (cams.eye[2:3], cams.fov_y[2:3])), (cams[-1], (cams.eye[3:], cams.fov_y[3:])),
+                      (cams.with_pixel_offset(0.25, -0.5), (cams.eye, cams.fov_y))):
+        ref = checked(got)
+        assert type(got) is Cameras and torch.equal(got.eye, want[0]) and torch.equal(got.fov_y, want[1])
+        for f in fields(Cameras):
+            a, b = getattr(got, f.name), getattr(ref, f.name)
+            assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b, f.name
+    assert cams.with_pixel_offset(0.25, -0.5).pixel_offset == (0.25, -0.5)
+    assert cams.to() is cams and cams.to(dtype=torch.float64) is cams and cams.to(device="cpu") is cams
+    assert cams.to(dtype=torch.float32).eye.dtype == torch.float32
+    for take in (slice(2, 2), [], torch.zeros(0, dtype=torch.long)):
+        with pytest.raises(TexreliefError, match="Cameras: no views"):
+            cams[take]
+    far = Cameras.look_at((1e39, 1.0, 0.0), dtype=torch.float64)  # finite in float64, not in float32
+    with pytest.raises(TexreliefError, match=r"Cameras.eye: holds non-finite values"):
+        far.to(dtype=torch.float32)
+    scene = Scene(material=Material.preset("stones", size=16), grid=6)
+    three, two64 = Cameras.orbit(3, width=16, height=12), Cameras.orbit(2, width=16, height=12, dtype=torch.float64)
+    calls = []
+    real = Cameras.__post_init__
+    monkeypatch.setattr(Cameras, "__post_init__", lambda self: calls.append(1) or real(self))
+    render(scene, three, batch_size=1)  # three chunks
+    assert calls == []
+    render(scene, two64)  # float64 cameras, a float32 render: converted, so checked
+    assert calls == [1]
+
+
 def _fresh(mat):
     """The same maps in a new material (nothing prepared)."""
     return Material(mat.albedo.clone(), mat.height.clone(), mat.normal.clone(), mat.ao.clone(), name=mat.name,

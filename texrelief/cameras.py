@@ -9,7 +9,7 @@ world-to-camera extrinsics (x right, y down, z forward; pixel (c, r) centre at
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -186,8 +186,7 @@ class Cameras:
                 raise IndexError(f"Cameras: view {idx} out of range for {n} views")
             idx = idx % n
             idx = slice(idx, idx + 1)
-        return Cameras(self.eye[idx], self.target[idx], self.up[idx], self.fov_y[idx], self.width, self.height,
-                       self.pixel_offset)
+        return self._derived(eye=self.eye[idx], target=self.target[idx], up=self.up[idx], fov_y=self.fov_y[idx])
 
     @property
     def device(self) -> torch.device:
@@ -198,15 +197,34 @@ class Cameras:
         return self.eye.dtype
 
     def to(self, device=None, dtype=None) -> "Cameras":
-        return Cameras(*(getattr(self, n).to(device=device, dtype=dtype) for n in ("eye", "target", "up", "fov_y")),
-                       self.width, self.height, self.pixel_offset)
+        """The views on ``device`` in ``dtype`` (None: as they are); itself where nothing changes.
+        Checked again where the dtype changes (rounding can make a value infinite, or an up
+        vector parallel to its view)."""
+        moved = tuple(getattr(self, n).to(device=device, dtype=dtype) for n in ("eye", "target", "up", "fov_y"))
+        if all(m is getattr(self, n) for m, n in zip(moved, ("eye", "target", "up", "fov_y"))):
+            return self
+        if moved[0].dtype != self.dtype:
+            return Cameras(*moved, self.width, self.height, self.pixel_offset)
+        return self._derived(eye=moved[0], target=moved[1], up=moved[2], fov_y=moved[3])
 
     def with_size(self, width: int, height: int) -> "Cameras":
         return Cameras(self.eye, self.target, self.up, self.fov_y, width, height, self.pixel_offset)
 
     def with_pixel_offset(self, dx: float, dy: float) -> "Cameras":
         """The same views sampling each pixel at ``(dx, dy)`` pixels from its centre."""
-        return Cameras(self.eye, self.target, self.up, self.fov_y, self.width, self.height, (float(dx), float(dy)))
+        return self._derived(pixel_offset=(float(dx), float(dy)))
+
+    def _derived(self, **changes) -> "Cameras":
+        """A copy with ``changes``: some of its views, the same values on another device, another
+        pixel offset. Valid where this one is, so not checked again: the checks are ~25 tensor
+        ops, ~180 us, and a render derived its cameras 2 (one view) to 9 (16 views) times. Only
+        an empty selection is refused."""
+        out = object.__new__(Cameras)
+        for f in fields(self):
+            object.__setattr__(out, f.name, changes.get(f.name, getattr(self, f.name)))
+        if out.eye.shape[0] < 1:
+            raise TexreliefError("Cameras: no views")
+        return out
 
     # ------------------------------------------------------------------ matrices
     def basis(self):
