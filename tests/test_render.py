@@ -472,8 +472,9 @@ def test_cameras_iterate_and_index_like_a_sequence():
 def test_derived_cameras_equal_checked_ones_and_are_checked_where_they_can_turn_invalid(monkeypatch):
     """Views taken from checked cameras (a slice, indices, the same values on a device, another pixel
     offset) are not checked again, and are the cameras a full construction gives; an empty
-    selection, and a dtype change that rounds a value to infinity, are still refused; a render of
-    cameras already on its device and dtype checks none (each check is ~25 tensor ops)."""
+    selection, and a dtype change that rounds a value to infinity, are still refused; a render checks
+    the cameras it is given once, and none of those it derives from them (each check is ~25
+    tensor ops), so cameras written in place since they were made are still refused."""
     from dataclasses import fields
 
     from texrelief import TexreliefError
@@ -503,10 +504,16 @@ def test_derived_cameras_equal_checked_ones_and_are_checked_where_they_can_turn_
     calls = []
     real = Cameras.__post_init__
     monkeypatch.setattr(Cameras, "__post_init__", lambda self: calls.append(1) or real(self))
-    render(scene, three, batch_size=1)  # three chunks
-    assert calls == []
-    render(scene, two64)  # float64 cameras, a float32 render: converted, so checked
-    assert calls == [1]
+    checks = []
+    real_check = Cameras._check
+    monkeypatch.setattr(Cameras, "_check", lambda self: checks.append(1) or real_check(self))
+    render(scene, three, batch_size=1)  # three chunks: the given cameras checked once, nothing derived checked
+    assert calls == [] and checks == [1]
+    render(scene, two64)  # float64 cameras, a float32 render: converted, so checked once too
+    assert calls == [1] and checks == [1, 1]
+    three.eye[1] = three.target[1]  # written in place since it was checked: the render says so
+    with pytest.raises(TexreliefError, match=r"Cameras\[1\]: eye equals target"):
+        render(scene, three)
 
 
 def _fresh(mat):

@@ -58,6 +58,10 @@ class Cameras:
     pixel_offset: tuple = (0.0, 0.0)
 
     def __post_init__(self):
+        self._check()
+
+    def _check(self) -> None:
+        """Refuse (:class:`~texrelief.TexreliefError`, naming the field and the view) what no camera can be."""
         for n in ("eye", "target", "up"):
             t = getattr(self, n)
             if not isinstance(t, torch.Tensor) or t.dim() != 2 or t.shape[1] != 3:
@@ -217,8 +221,8 @@ class Cameras:
     def _derived(self, **changes) -> "Cameras":
         """A copy with ``changes``: some of its views, the same values on another device, another
         pixel offset. Valid where this one is, so not checked again: the checks are ~25 tensor
-        ops, ~180 us, and a render derived its cameras 2 (one view) to 9 (16 views) times. Only
-        an empty selection is refused."""
+        ops, ~180 us, and a render derived its cameras 2 (one view) to 9 (16 views) times (it now
+        checks the cameras it is given once). Only an empty selection is refused."""
         out = object.__new__(Cameras)
         for f in fields(self):
             object.__setattr__(out, f.name, changes.get(f.name, getattr(self, f.name)))
