@@ -222,7 +222,7 @@ class Cameras:
         """A copy with ``changes``: some of its views, the same values on another device, another
         pixel offset. Valid where this one is, so not checked again: the checks are ~25 tensor
         ops, ~180 us, and a render derived its cameras 2 (one view) to 9 (16 views) times (it now
-        checks the cameras it is given once). Only an empty selection is refused."""
+        checks the cameras it is given once, see ``render()``). Only an empty selection is refused."""
         out = object.__new__(Cameras)
         for f in fields(self):
             object.__setattr__(out, f.name, changes.get(f.name, getattr(self, f.name)))

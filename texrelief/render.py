@@ -319,8 +319,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         raise TexreliefError(f"render(): cameras has {b} views but material has {m} (expected 1 or {b})")
     given = cameras
     cameras = cameras.to(device=device, dtype=dtype)
-    if cameras is given:  # (checked again once, where nothing made a new Cameras: its tensors may
-        cameras._check()  # have been written in place since it was made)
+    if cameras.dtype == given.dtype:  # (checked once more, unless a dtype change just did: their
+        cameras._check()              # tensors may have been written in place since they were made)
     if batch_size is not None and batch_size < 1:
         raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
     fields = _outputs(outputs)
