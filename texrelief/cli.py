@@ -180,10 +180,10 @@ def _render(args) -> int:
     if args.compile:
         from ._compile import dynamic_threads
         dynamic_threads()  # (its switch refused here, before the note and any work, when it is not on/off)
-    if args.compile and not args.quiet:
-        print("texrelief render: compiling the hot stages first (10-60 s the first time on a machine; "
-              "Inductor keeps them on disk for later runs)", file=sys.stderr, flush=True)
-    if args.compile:  # compile on two views, then on up to 16 (torch.compile specialises sizes of 1 and
+        if not args.quiet:
+            print("texrelief render: compiling the hot stages first (10-60 s the first time on a machine; "
+                  "Inductor keeps them on disk for later runs)", file=sys.stderr, flush=True)
+        # compile on two views, then on up to 16 (torch.compile specialises sizes of 1 and
         t0 = time.perf_counter()  # sizes that happen to be equal; more views reach more code paths, each
         for k in sorted({2, min(len(cams), 16)}):  # compiled on first use), so the line below times the rendering
             render(scene, cams[:k], batch_size=args.batch, max_memory=budget, compile=True, outputs=NPZ_OUTPUTS)

@@ -84,8 +84,13 @@ class GBuffer:
     @staticmethod
     def empty(b: int, h: int, w: int, dtype, device) -> dict:
         """Uninitialised buffers of B views, by name, to fill with :meth:`from_surface` (``dest``)."""
-        return {k: torch.empty((b, h, w) + ((c,) if c else ()), dtype=t or dtype, device=device)
-                for k, (c, t) in GBuffer.CHANNELS.items()}
+        return {k: GBuffer._new(k, b, h, w, dtype, device) for k in GBuffer.CHANNELS}
+
+    @staticmethod
+    def _new(name: str, b: int, h: int, w: int, dtype, device) -> torch.Tensor:
+        """Buffer ``name`` of B views, uninitialised (``dtype``: the surface's, where the buffer's own is None)."""
+        c, t = GBuffer.CHANNELS[name]
+        return torch.empty((b, h, w) + ((c,) if c else ()), dtype=t or dtype, device=device)
 
     @staticmethod
     def from_surface(s: Surface, dest: dict | None = None) -> "GBuffer":
@@ -101,7 +106,7 @@ class GBuffer:
             c = GBuffer.CHANNELS[name][0]
             out = dest.get(name)
             if out is None:
-                out = torch.empty((b, h, w) + ((c,) if c else ()), dtype=v.dtype, device=dev)
+                out = GBuffer._new(name, b, h, w, s.depth.dtype, dev)
             out.fill_(fill)
             flat = out.view(-1)
             if not c:

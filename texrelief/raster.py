@@ -426,20 +426,13 @@ def _merge_rare(order: torch.Tensor, counts: list):
     # (Python-side, this was ~230 us a block, one view of the default scene, with a dict scan per
     # class and a slice per class)
     runs, new = [], [0] * len(counts)
-    for t, cs in enumerate(folded):
-        for c in cs:
-            if counts[c]:
-                new[t] += counts[c]
-                if runs and runs[-1][1] == starts[c]:
-                    runs[-1][1] = starts[c + 1]
-                else:
-                    runs.append([starts[c], starts[c + 1]])
-    if counts[_CROSS]:
-        new[_CROSS] = counts[_CROSS]
-        if runs and runs[-1][1] == starts[_CROSS]:
-            runs[-1][1] = starts[_CROSS + 1]
-        else:
-            runs.append([starts[_CROSS], starts[_CROSS + 1]])
+    for t, c in [(t, c) for t, cs in enumerate(folded) for c in cs] + [(_CROSS, _CROSS)]:  # (crossings last)
+        if counts[c]:
+            new[t] += counts[c]
+            if runs and runs[-1][1] == starts[c]:
+                runs[-1][1] = starts[c + 1]
+            else:
+                runs.append([starts[c], starts[c + 1]])
     pieces = [order[a:b] for a, b in runs]
     return (pieces[0] if len(pieces) == 1 else torch.cat(pieces)), new
 
