@@ -505,6 +505,54 @@ def test_eager_vertex_records_written_row_by_row_are_the_stacked_ones(monkeypatc
         assert torch.equal(lattice_clip_planar(xs, zs, heights, rows), cx + cz + rows[:, :, 1, None, None] * heights[:, None])
 
 
+def test_eager_set_up_records_are_the_compiled_forms(monkeypatch):
+    """raster._setup, eager (rows written into the records, the sign applied to the rounded rows in
+    one pass, the box record row by row), gives the records of its compiled form (rows stacked,
+    run eagerly here) bit for bit: triangles of both orientations, crossing and behind the near
+    plane, degenerate, past the image and NaN; int64 and int32 ids."""
+    from texrelief import raster as R
+    g = torch.Generator().manual_seed(5)
+    for dt, ids in ((torch.float32, torch.int64), (torch.float32, torch.int32), (torch.float64, torch.int64)):
+        t, h, w = 600, 37, 53
+        x, y = (torch.randn(3, t, generator=g, dtype=dt) * 2 for _ in range(2))
+        ww = torch.rand(3, t, generator=g, dtype=dt) * 3 - 0.5
+        x[:, :40] = x[0, :40]  # degenerate: three equal corners
+        y[:, :40] = y[0, :40]
+        ww[:, :40] = ww[0, :40]
+        x[1, 40:45] = float("nan")
+        recs = [R._vertex_records.eager(x[k], y[k], ww[k], h, w)[:R._SETUP_ROWS] for k in range(3)]
+        view = torch.randint(0, 4, (t,), generator=g).to(ids)
+        tid = torch.randperm(t, generator=g).to(ids)
+        got = R._setup.eager(*recs, view, tid, h, w)
+        with monkeypatch.context() as m:
+            m.setattr(torch.compiler, "is_compiling", lambda: True)
+            want = R._setup.eager(*recs, view, tid, h, w)
+        assert torch.equal(got[1], want[1]) and got[1].dtype == ids
+        a, b = got[0], want[0]
+        assert a.shape == b.shape == (R._TREC, t) and a.dtype == b.dtype == dt
+        nan = a.isnan()
+        assert torch.equal(nan, b.isnan()) and not nan[:, 45:].any()
+        bits = torch.int32 if dt == torch.float32 else torch.int64
+        assert torch.equal(a.masked_fill(nan, 0).view(bits), b.masked_fill(nan, 0).view(bits))  # (-0.0 too)
+        assert (a[R._THR.stop - 1, :40] == float("inf")).all()  # degenerate: covers nothing
+
+
+def test_sorted_corners_decode_the_flat_triangle_index():
+    """raster._sorted_corners of triangles indexed in a block's (B, 2, R, n) order gives the
+    lattice indices of the corners (v00, v01, v10) for half 0, (v01, v11, v10) for half 1 in the
+    (B, R+1, n+1) lattice, the view and the recorded id 2 (i n + j) + half of the whole grid."""
+    from texrelief import raster as R
+    b, nrows, n, r0 = 3, 4, 7, 5
+    order = torch.randperm(b * 2 * nrows * n)[:50]
+    (c0, c1, c2), view, tid = R._sorted_corners(order, None, n, nrows, r0)
+    for k, o in enumerate(order.tolist()):
+        v, half, i, j = o // (2 * nrows * n), o // (nrows * n) % 2, o // n % nrows, o % n
+        steps = (((0, 0), (0, 1), (1, 0)), ((0, 1), (1, 1), (1, 0)))[half]  # (row, column) of each corner
+        at = [(v * (nrows + 1) + i + di) * (n + 1) + j + dj for di, dj in steps]
+        assert [int(c0[k]), int(c1[k]), int(c2[k])] == at
+        assert int(view[k]) == v and int(tid[k]) == 2 * ((r0 + i) * n + j) + half
+
+
 def test_rasterize_refuses_bad_meshes_naming_the_argument():
     from texrelief import TexreliefError
     cams = Cameras.look_at((0, 3, 0), up=(0, 0, -1), width=8, height=6)

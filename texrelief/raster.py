@@ -281,36 +281,58 @@ def _setup(r0: torch.Tensor, r1: torch.Tensor, r2: torch.Tensor, view: torch.Ten
     e = [_cross(v[1], v[2]), _cross(v[2], v[0]), _cross(v[0], v[1])]
     det = v[0][0] * e[0][0] + v[0][1] * e[0][1] + v[0][2] * e[0][2]
     del v  # (eager: each float64 temporary is freed once used, see below)
-    sgn = 1 - 2 * (det < 0).to(hp)
-    # compiled: one stack, not row-by-row writes (which torch.compile turns into a select over
-    # every row); eager, each row goes straight into the record, so that the rows and their stack
-    # are not in memory together (with the float64 corners and edges freed once used, the eager
-    # set-up's peak is ~0.6x what it was)
-    rec = None if torch.compiler.is_compiling() else torch.empty((_TREC,) + det.shape, dtype=dt, device=det.device)
-    rows = []
-
-    def put(x):
-        rows.append(x if rec is None else rec[len(rows)].copy_(x))
-    for j in range(3):  # coefficient a, b, c of e0, e1, e2 and of S = e0 + e1 + e2 (in front where > 0)
-        for k in range(3):
-            put((e[k][j] * sgn).to(dt))
-        put(((e[0][j] + e[1][j] + e[2][j]) * sgn).to(dt))
-    del e, sgn
-    ea, eb = rows[0:3], rows[4:7]
     tiny = -torch.finfo(dt).tiny
-    for a, b in zip(ea, eb):  # the tie rule: e_k >= 0 on left/top edges
-        put(((a > 0) | ((a == 0) & (b > 0))).to(dt) * tiny)
     front_any = _front(r0[_VW]) | _front(r1[_VW]) | _front(r2[_VW])
     ok = (det != 0) & torch.isfinite(det) & front_any
-    put(1 / ok.to(dt) - 1)  # S > 0, or S > inf (never) for a triangle that is not ok
-    put(det.abs().to(dt))
-    if rec is None:
-        rec = torch.stack(rows)
+    if torch.compiler.is_compiling():
+        # one stack, not row-by-row writes (which torch.compile turns into a select over every row)
+        sgn = 1 - 2 * (det < 0).to(hp)
+        rows = []
+        for j in range(3):  # coefficient a, b, c of e0, e1, e2 and of S = e0 + e1 + e2 (in front where > 0)
+            rows += [(e[k][j] * sgn).to(dt) for k in range(3)] + [((e[0][j] + e[1][j] + e[2][j]) * sgn).to(dt)]
+        for a, b in zip(rows[0:3], rows[4:7]):  # the tie rule: e_k >= 0 on left/top edges
+            rows.append(((a > 0) | ((a == 0) & (b > 0))).to(dt) * tiny)
+        rec = torch.stack(rows + [1 / ok.to(dt) - 1, det.abs().to(dt)])
+    else:
+        # eager, each row goes straight into the record (rounded by the copy), so that the rows and
+        # their stack are not in memory together (with the float64 corners and edges freed once
+        # used, the eager set-up's peak is ~0.6x what it was); the sign is applied to the rounded
+        # rows in one pass (exact: rounding to nearest commutes with negation), and the tie rule
+        # runs on the three edges at once: 20 fewer passes over the triangles
+        rec = torch.empty((_TREC,) + det.shape, dtype=dt, device=det.device)
+        for j in range(3):
+            for k in range(3):
+                rec[4 * j + k].copy_(e[k][j])
+            rec[4 * j + 3].copy_(e[0][j] + e[1][j] + e[2][j])
+        rec[:12].mul_(1 - 2 * (det < 0).to(dt))
+        del e
+        a, b = rec[0:3], rec[4:7]
+        torch.mul(((a > 0) | ((a == 0) & (b > 0))).to(dt), tiny, out=rec[12:15])
+        torch.sub(1 / ok.to(dt), 1, out=rec[15])  # S > 0, or S > inf (never) for a triangle that is not ok
+        rec[16].copy_(det.abs())
+        return rec, _box_record(r0, r1, r2, view, tid, h, w)
     c0, c1, rr0, rr1 = (x.to(tid.dtype) for x in _corner_span(r0, r1, r2))  # (int64, or int32 ids: int32)
     c0, c1, rr0, rr1 = c0.clamp(0, w - 1), c1.clamp(max=w - 1), rr0.clamp(0, h - 1), rr1.clamp(max=h - 1)
     nr, nc = rr1 - rr0 + 1, c1 - c0 + 1
     irec = torch.stack([tid, view * (h * w) + rr0 * w + c0, rr0, c0, nr, nc])
     return rec, irec
+
+
+def _box_record(r0, r1, r2, view, tid, h: int, w: int):
+    """Eager, the integer record of :func:`_setup` (the compiled set-up stacks the same rows),
+    written row by row: the spans of columns and rows taken together (rows ``_CLO, _RLO`` and
+    ``_CHI, _RHI`` are every other row), ~10 fewer passes over the triangles and no stack."""
+    irec = torch.empty((6,) + tid.shape, dtype=tid.dtype, device=tid.device)
+    lo = torch.minimum(torch.minimum(r0[_CLO:_RHI:2], r1[_CLO:_RHI:2]), r2[_CLO:_RHI:2])  # first column, row
+    hi = torch.maximum(torch.maximum(r0[_CHI:_RHI + 1:2], r1[_CHI:_RHI + 1:2]), r2[_CHI:_RHI + 1:2]).to(tid.dtype)
+    irec[_TID].copy_(tid)
+    c0, rr0, nc, nr = irec[_C0], irec[_R0], irec[_NC], irec[_NR]
+    c0.copy_(lo[0]).clamp_(0, w - 1)  # (a float copied into an integer tensor: truncated, as .to does)
+    rr0.copy_(lo[1]).clamp_(0, h - 1)
+    torch.sub(hi[0].clamp_(max=w - 1), c0, out=nc).add_(1)
+    torch.sub(hi[1].clamp_(max=h - 1), rr0, out=nr).add_(1)
+    torch.mul(view, h * w, out=irec[_PIX]).add_(rr0, alpha=w).add_(c0)
+    return irec
 
 
 def _corner_span(a, b, c):
@@ -802,18 +824,18 @@ def _sorted_corners(order, q, n: int, nrows: int, r0: int):
     """Lattice indices of the corners (see grid.py: (v00, v01, v10) for half 0, (v01, v11, v10)
     for half 1), view and recorded id of the triangles ``order`` of a block: indices into
     ``(B, 2, R, n)`` (``q`` None) or into ``(2, Q)`` over the kept quads ``q``."""
-    if q is None:
-        per_view = 2 * nrows * n
-        view = floordiv(order, per_view)
-        rem = order - view * per_view
-        half = floordiv(rem, nrows * n)
-        qq = rem - half * (nrows * n) + view * (nrows * n)  # (view R + i) n + j
+    if q is None:  # order = (2 view + half) R n + i n + j: two divisions, not four (eager, a block of
+        # the default scene, 123,000 triangles: 1.7 ms, not 2.6)
+        g = floordiv(order, nrows * n)  # 2 view + half
+        ij = order - g * (nrows * n)  # i n + j within the block
+        half, view = g & 1, g >> 1
+        base = view * ((nrows + 1) * (n + 1)) + ij + floordiv(ij, n)  # (view (R+1) + i) (n+1) + j
     else:
         nq = q.shape[0]
         half = floordiv(order, nq)
-        qq = q.index_select(0, order - half * nq)
-    view, base = _quad_base(qq, n, nrows)
-    ij = qq - view * (nrows * n)  # i n + j within the block
+        qq = q.index_select(0, order - half * nq)  # (view R + i) n + j
+        view, base = _quad_base(qq, n, nrows)
+        ij = qq - view * (nrows * n)  # i n + j within the block
     corners = (base + half, base + 1 + half * (n + 1), base + (n + 1))
     return corners, view, 2 * (ij + r0 * n) + half
 
