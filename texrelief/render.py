@@ -640,15 +640,14 @@ def _assemble(scene: Scene, parts: list, gb, fields: tuple = tuple(_FIELDS),
         if img is None:
             img = _new_image(name, b, h, w, dt, dev)
         nc = max(_FIELDS[name], 1)
-        if name == "rgb":
-            planes = img.view(b, nc, hw)
-            for k in range(nc):
-                planes[:, k].fill_(scene.background[k])  # (fill_: an assigned float is a broadcast copy, 2x slower)
-        else:
-            img.zero_()
+        planes = img.view(b, nc, hw)
         at = channel0(first_at, index, view, nc)
         flat, planar = img.view(-1), v.t()  # the planar (N, C) results are (C, N) in memory
         for k in range(nc):  # one scatter per channel, with one index for all (not an index per channel)
+            # each channel's plane filled just before its scatter, so that it is still in cache then (a
+            # compiled chunk's images, 8 views at 256x256, are 34 MB, this machine's whole L3): 16 views
+            # compiled x0.982, eager (chunks of 4 views) the same
+            planes[:, k].fill_(scene.background[k] if name == "rgb" else 0.0)  # (fill_: 2x an assigned float)
             flat[k * hw:].scatter_(0, at, planar[k])  # (scatter_: 3-5x faster than index_copy_ on CPUs)
         if gone is not None:
             back = channel0(gone_at, *gone, nc)
