@@ -537,6 +537,18 @@ def test_eager_set_up_records_are_the_compiled_forms(monkeypatch):
         assert (a[R._THR.stop - 1, :40] == float("inf")).all()  # degenerate: covers nothing
 
 
+def test_eager_floordiv_is_integer_floor_division():
+    """raster.floordiv, eager (a shift for a power of two), equals ``//`` for int32 and int64,
+    powers of two and not, values up to 2**40."""
+    from texrelief.raster import floordiv
+    g = torch.Generator().manual_seed(3)
+    for dt, top in ((torch.int64, 2 ** 40), (torch.int32, 2 ** 31 - 1)):
+        a = torch.cat([torch.randint(0, top, (500,), generator=g), torch.arange(300)]).to(dt)
+        for d in (1, 2, 3, 64, 100, 256, 255, 257, 65536, 2 ** 20):
+            got = floordiv(a, d)
+            assert got.dtype == dt and torch.equal(got, a // d), (dt, d)
+
+
 def test_sorted_corners_decode_the_flat_triangle_index():
     """raster._sorted_corners of triangles indexed in a block's (B, 2, R, n) order gives the
     lattice indices of the corners (v00, v01, v10) for half 0, (v01, v11, v10) for half 1 in the

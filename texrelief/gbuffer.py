@@ -152,7 +152,7 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     dt = hf.dtype
     # a 1-D nonzero of bytes (about half the cost of the 3-D nonzero of bools), then view, row, column
     index = (zbuf != EMPTY).view(torch.uint8).nonzero()[:, 0]
-    view = index // (h * w)
+    view = floordiv(index, h * w)
     key = zbuf.index_select(0, index)
     counts = torch.bincount(view, minlength=b).tolist()
     cams = cams.to(dtype=dt)

@@ -801,7 +801,7 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
 
 
 def floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
-    """``a // d`` of a non-negative integer tensor by a positive int, ``a + d < 2**53`` (same dtype).
+    """``a // d`` of a non-negative integer tensor by a positive int ``d``, ``a + d < 2**53`` (same dtype).
 
     Compiled, through float64: Inductor's vectorised int64 division by a size it does not know
     is a scalar loop (5-10% slower compiled triangle set-up); a float64 quotient, correctly
@@ -809,6 +809,8 @@ def floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
     """
     if torch.compiler.is_compiling():
         return (a.to(torch.float64) / d).to(a.dtype)
+    if d & (d - 1) == 0:  # eager, by a power of two (image sizes, as a rule): a shift, ~6x faster, exact
+        return a >> (d.bit_length() - 1)
     return a // d
 
 
