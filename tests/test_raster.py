@@ -565,6 +565,28 @@ def test_sorted_corners_decode_the_flat_triangle_index():
         assert int(view[k]) == v and int(tid[k]) == 2 * ((r0 + i) * n + j) + half
 
 
+def test_compiled_form_of_the_surface_pass_gathers_the_views_constants_as_the_eager_copy(monkeypatch):
+    """gbuffer.grid_surface in its compiled form (the views' (12, B) table of constants goes into
+    the pass and is gathered there, not copied to every pixel first; int32 indices), run eagerly,
+    gives the eager surface bit for bit: 3 views, uv derivatives, the vertex normals."""
+    from texrelief import Material, Scene, _compile
+    from texrelief import gbuffer as G
+    from texrelief.bench import standard_views
+    from texrelief.render import _Prepared
+    prep = _Prepared(Scene(material=Material.preset("stones"), grid=20), torch.device("cpu"), torch.float32)
+    cams = standard_views(3, 32)
+    z = _zbuffer_grid(prep.hf, cams)
+    want = G.grid_surface(prep.hf, prep.vnormals, cams, z, derivatives=True)
+    seen, eager = [], G._surface.eager
+    with monkeypatch.context() as m:
+        m.setattr(_compile, "enabled", lambda: True)
+        m.setattr(G, "_surface", lambda *a, **k: seen.append(a[4].shape) or eager(*a, **k))
+        got = G.grid_surface(prep.hf, prep.vnormals, cams, z, derivatives=True)
+    assert seen == [(12, 3)] and len(set(want.counts)) > 1 and want.counts == got.counts
+    for f in ("index", "view", "tri_id", "depth", "position", "uv", "normal", "bary", "duv_dx", "duv_dy"):
+        assert torch.equal(getattr(got, f), getattr(want, f)), f
+
+
 def test_rasterize_refuses_bad_meshes_naming_the_argument():
     from texrelief import TexreliefError
     cams = Cameras.look_at((0, 3, 0), up=(0, 0, -1), width=8, height=6)

@@ -162,9 +162,14 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
     # per-view constants, one row each, repeated over the view's pixels (contiguous runs: no gather)
     per_view = torch.cat([cams.eye, tx[:, None] * right, ty[:, None] * up, -back], 1)
     drawn_views = [v for v, k in enumerate(counts) if k]
-    if len(drawn_views) == 1 and not _compile.enabled():
+    by_view = _compile.enabled()
+    if by_view:
+        # compiled, the (12, B) table goes in and the pass gathers each pixel's constants in its own
+        # loop: not 48 bytes a pixel written here and read back there
+        pv = per_view.t().contiguous()
+    elif len(drawn_views) == 1:
         # eager, pixels of one view (a large view's chunk): its constants broadcast, not copied to
-        # every pixel (12 floats a pixel; compiled, a broadcast input would be another variant)
+        # every pixel (12 floats a pixel)
         pv = per_view[drawn_views[0], :, None].expand(-1, index.numel())
     else:
         pv = per_pixel(per_view, counts).t()
@@ -189,7 +194,8 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
         index, view, tid, zbits = (x.to(torch.int32) for x in (index, view, tid, zbits))
     yf = None if hf.lazy else hf.y.reshape(-1)
     tid, t, pos, uv, bary, nrm, dx_, dy_ = _surface(index, tid, zbits, view, pv, yf, vn, hf.n,
-                                                    hf.views > 1, h, w, float(dx), float(dy), derivatives, yc, vc)
+                                                    hf.views > 1, h, w, float(dx), float(dy), derivatives, yc, vc,
+                                                    by_view)
     index, view, tid = index.long(), view.long(), tid.long()
     # A pixel whose ray lies in its triangle's plane (the eye exactly on the surface, the triangle seen
     # edge-on) has no intersection: the plane solve gives t = 0, the eye itself, where the rasterizer's
@@ -205,17 +211,19 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
 
 @maybe_compiled
 def _surface(index, tid, zbits, view, pv, yf, vn, n: int, per_view: bool, h: int, w: int,
-             dx: float = 0.0, dy: float = 0.0, derivatives: bool = False, yc=None, vc=None):
+             dx: float = 0.0, dy: float = 0.0, derivatives: bool = False, yc=None, vc=None, pv_by_view: bool = False):
     """Ray/triangle-plane intersection and the attributes of each drawn pixel (see the module docstring).
 
     ``index, view (N,)``: the pixels' flat index into ``(B, H, W)`` and their view; ``tid, zbits
     (N,)``: the halves of their z-buffer keys, triangle id and float32 depth bits (int64 all, or
     int32 all). ``pv (12, N)``: per pixel, its view's eye, right * tan(fov_x / 2), up * tan(fov_y / 2)
-    and forward. Heights: gathered from ``yf``, the flat lattice(s), or (``yf`` None, a lazy
+    and forward (with ``pv_by_view``, ``(12, B)``, those of each view, gathered here). Heights: gathered from ``yf``, the flat lattice(s), or (``yf`` None, a lazy
     heightfield) given, ``yc (4, N)``, at the quad's corners v00, v01, v10, v11. Vertex normals:
     gathered from ``vn (V, 3)``, or given at the triangle's three corners, ``vc (3, N, 3)``.
     """
     dt = pv.dtype
+    if pv_by_view:  # pv is the (12, B) table of the views
+        pv = pv.index_select(1, view)
     p_in_view = index - view * (h * w)
     r = floordiv(p_in_view, w)  # (compiled: through float64, see raster.floordiv)
     c = p_in_view - r * w
