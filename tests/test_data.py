@@ -134,6 +134,34 @@ def test_samples_sharing_a_scene_render_in_one_call_by_default(monkeypatch):
     assert [n for n, _ in calls] == [1, 1, 1]
 
 
+def test_samples_lit_differently_render_together_by_material_in_request_order(monkeypatch):
+    """Samples that differ only in their light (drawn per sample by default) render in one call,
+    each view with its own light, grouped by material wherever they are in the request; the list
+    keeps the request's order, and each sample is the one rendered alone, bit for bit."""
+    import texrelief.data as D
+    calls = []
+    real = D.render
+
+    def spy(scene, cams, **kw):
+        calls.append((scene.material.name, len(cams), len(kw["view_lights"])))
+        return real(scene, cams, **kw)
+    s = tiny(height_scale=0.2)  # two materials, lights drawn per sample
+    order = [7, 2, 5, 0, 3, 6, 1, 4]
+    with monkeypatch.context() as m:
+        m.setattr(D, "render", spy)
+        got = render_samples(s, order)
+    mats = [D.draw(s, i).material for i in order]
+    names = [s.materials[k]["name"] for k in mats]
+    assert len({D.draw(s, i).light_position for i in order}) == 8 and len(set(names)) == 2
+    assert sorted(calls) == sorted((n, names.count(n), names.count(n)) for n in set(names))  # a call a material
+    assert [smp["index"] for smp in got] == order
+    for i, smp in zip(order, got):
+        alone = render_samples(s, [i])[0]
+        assert smp["params"] == alone["params"]  # (its own light in its record)
+        for k in BUFFERS:
+            assert torch.equal(smp[k], alone[k]), (i, k)
+
+
 # ----------------------------------------------------------------------------- datasets
 
 def test_map_dataset_items_and_batches():

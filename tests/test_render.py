@@ -630,3 +630,42 @@ def test_threads_rendering_one_material_share_what_it_keeps():
     for t in threads:
         t.join()
     assert errors == []
+
+
+def test_view_lights_light_each_view_as_a_scene_of_its_lights_does():
+    """render(..., view_lights=...): each view with its own lights (two a view here, a point and a
+    directional one, with self-shadowing) is the render of that view with those lights as
+    scene.lights, bit for bit; views lit differently still share one call."""
+    from dataclasses import replace
+
+    from texrelief.scene import Shadows
+    scene = Scene(material=Material.preset("stones", size=32), grid=12, shadows=Shadows(enabled=True, layers=8))
+    cams = Cameras.orbit(3, elevation=40, distance=3.0, width=24, height=20)
+    lit = [(Light(position=(1.0, 2.0, 0.5), color=(1.0, 0.8, 0.6)),
+            Light(type="directional", direction=(0.3, -1.0, 0.2), color=(0.2, 0.2, 0.3))),
+           (Light(position=(-1.5, 1.0, 0.0), color=(0.5, 1.0, 1.0)),
+            Light(type="directional", direction=(-0.5, -1.0, 0.0), color=(0.3, 0.1, 0.0))),
+           (Light(position=(0.0, 3.0, -2.0)), Light(type="directional", direction=(0.0, -1.0, 0.0)))]
+    got = render(scene, cams, view_lights=lit, batch_size=2)  # (two chunks: each takes its views' lights)
+    for i in range(3):
+        alone = render(replace(scene, lights=lit[i]), cams[i:i + 1])
+        for f in ("rgb", "depth", "normal", "uv", "albedo", "ao"):
+            assert torch.equal(getattr(got, f)[i], getattr(alone, f)[0]), (i, f)
+    assert not torch.equal(got.rgb[0], render(scene, cams[0:1]).rgb[0])  # (not the scene's own light)
+
+
+def test_view_lights_are_checked_naming_the_view_and_the_light():
+    from texrelief import TexreliefError
+    scene = Scene(material=Material.neutral(), grid=2)
+    cams = Cameras.orbit(2, width=8, height=6)
+    point, sun = Light(), Light(type="directional")
+    cases = [([(point,)], "view_lights must hold the lights of each of the 2 views, got 1"),
+             ((point, point), r"view_lights\[0\]: expected a non-empty sequence of lights, got Light"),
+             ([(point,), ()], r"view_lights\[1\]: expected a non-empty sequence of lights, got \(\)"),
+             ([(point,), (sun,)], r"view_lights\[1\] has lights \['directional'\] but view_lights\[0\] has \['point'\]"),
+             ([(point,), (point, point)], r"view_lights\[1\] has lights"),
+             ([(point,), (Light(position=(0.0, float("nan"), 1.0)),)], r"view_lights\[1\]\[0\]\.position"),
+             ([(point,), ("light",)], r"view_lights\[1\]\[0\]: expected a Light, got str")]
+    for lights, msg in cases:
+        with pytest.raises(TexreliefError, match=msg):
+            render(scene, cams, view_lights=lights)

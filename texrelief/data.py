@@ -88,10 +88,10 @@ class SampleParams:
     light_position: tuple
     light_color: tuple
 
-    def scene_key(self) -> tuple:
-        """Samples with equal keys share a :class:`Scene` and render in one call."""
-        return (self.material, self.normal, self.parallax, self.width, self.height, self.height_scale,
-                self.light_position, self.light_color)
+    def batch_key(self) -> tuple:
+        """Samples with equal keys share a :class:`Scene` but for their light, and render in one call
+        (each view with its own light, ``render``'s ``view_lights``)."""
+        return (self.material, self.normal, self.parallax, self.width, self.height, self.height_scale)
 
 
 def draw(spec: Spec, index: int) -> SampleParams:
@@ -158,12 +158,14 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
                    compile: bool = False) -> list:
     """Render samples ``indices`` -> a list of sample dicts (the module docstring), in order.
 
-    Consecutive samples that share a scene (material, modes, size, height scale and light) are
-    rendered in one :func:`render` call, ``batch_size`` views at a time (default: render's own
-    chunks, as many views as fit its memory budget; on the CPU 16 samples of one scene rendered
-    together take ~0.8x the time of 16 one at a time on one thread, ~0.6x on two). The samples
-    agree with those rendered one at a time to float rounding. ``compile`` is render's (the
-    samples then agree with eager ones to ~1e-4, not bit for bit).
+    The samples that share a scene but for their light (material, modes, size and height scale:
+    :meth:`SampleParams.batch_key`), wherever they are in ``indices``, are rendered in one
+    :func:`render` call, each view with its own light (``view_lights``), ``batch_size`` views at
+    a time (default: render's own chunks, as many views as fit its memory budget; on the CPU 16
+    samples of one scene rendered together take ~0.8x the time of 16 one at a time on one thread,
+    ~0.6x on two); the list is in the order of ``indices``. The samples agree with those rendered
+    one at a time to float rounding. ``compile`` is render's (the samples then agree with eager
+    ones to ~1e-4, not bit for bit).
 
     Example:
         >>> spec = spec_from_dict({"grid": 4, "image": {"width": 16, "height": 12}})
@@ -172,20 +174,20 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
     """
     device = torch.device(device or "cpu")
     params = [draw(spec, i) for i in indices]
-    out = []
-    i = 0
-    while i < len(params):
-        j = i + 1
-        while j < len(params) and params[j].scene_key() == params[i].scene_key():
-            j += 1
-        group = params[i:j]
-        scene = make_scene(spec, group[0], device)
+    groups: dict = {}  # batch key -> positions in params, in order
+    for k, p in enumerate(params):
+        groups.setdefault(p.batch_key(), []).append(k)
+    out = [None] * len(params)
+    for at in groups.values():
+        group = [params[k] for k in at]
+        scenes = [make_scene(spec, p, device) for p in group]  # (each sample's own, for its record)
         cams = make_cameras(group, device)
-        res = render(scene, cams, batch_size=batch_size, outputs=SAMPLE_OUTPUTS, compile=compile)
+        res = render(scenes[0], cams, batch_size=batch_size, outputs=SAMPLE_OUTPUTS, compile=compile,
+                     view_lights=[sc.lights for sc in scenes])
         ks, es = cams.intrinsics(), cams.extrinsics()
-        for b, p in enumerate(group):
-            out.append(_sample(spec, p, scene, cams[b], res, b, ks[b], es[b]))
-        i = j
+        for b, (k, p) in enumerate(zip(at, group)):
+            out[k] = _sample(spec, p, scenes[b], cams[b], res, b, ks[b], es[b])
+        del res
     return out
 
 

@@ -21,7 +21,7 @@ from .parallax import inside_unit_square, parallax_uv, tangent_view
 from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
 from .raster import _quads_per_block, _triangles_per_block, fine_grid, rasterize_grid
 from .sampling import PaddedMap, PointSampler, aligned_channels, prepare, prepare_packed
-from .scene import Scene
+from .scene import Scene, check_lights
 from .shading import shade_pixels
 from .shadows import shadow_factor, tangent_light
 
@@ -215,6 +215,7 @@ class _Prepared:
     def __init__(self, scene: Scene, device, dtype):
         mat = scene.material.to(device=device, dtype=dtype)  # (the material itself where it is there already)
         self.flip_green = mat.flip_green
+        self.view_lights = None  # (render's view_lights: one (kind, vector (B, 3), color (B, 3)) per light)
         # the padded maps and the heightfield are kept by the material for its next render (see
         # Material._cached): a render of one view of the default scene is ~10% faster for it
         self.height = mat._cached(("height",), ("height",), lambda: prepare(mat.height))
@@ -268,7 +269,7 @@ def _take(pm, sl: slice):
 
 def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: int | None = None,
            keep_gbuffer: bool = False, progress=None, compile: bool = False,
-           max_memory: int | None = None, outputs=None) -> RenderResult:
+           max_memory: int | None = None, outputs=None, view_lights=None) -> RenderResult:
     """Render every camera of ``cameras`` of ``scene``.
 
     Args:
@@ -292,6 +293,10 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
             :class:`RenderResult` fields: ``depth``, ``position``, ``normal``, ``uv``, ``albedo``,
             ``ao``, ``coverage``); default all. The others are None, neither written nor held in
             memory (the image alone: ``outputs=()``).
+        view_lights: the lights of each view, in place of ``scene.lights``: B sequences of
+            :class:`~texrelief.scene.Light`, as many in each, light k of the same type in every
+            view (so that views lit differently still render in one call; a dataset's samples
+            each with its own light, for one).
 
     Returns:
         A :class:`RenderResult` on the scene's device and dtype.
@@ -325,6 +330,7 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     if batch_size is not None and batch_size < 1:
         raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
     fields = _outputs(outputs)
+    lights = None if view_lights is None else _view_lights(view_lights, b, device, dtype)
     batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields, compile=compile)
     if max_memory is None:  # no budget: still within what the device has, split or refused before any work
         free = available_memory(device)
@@ -333,6 +339,7 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
                                     budget=f"the memory available on {device}", compile=compile)
     with _flush_denormals(), compiling(compile):
         prep = _Prepared(scene, device, dtype)
+        prep.view_lights = lights
         if batch_size >= b:
             res = _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer, fields)
             if progress is not None:
@@ -404,6 +411,27 @@ def _outputs(outputs) -> tuple:
         raise TexreliefError(f"render(): unknown output {unknown[0]} in outputs (expected some of "
                              f"{', '.join(f for f in _FIELDS if f not in ('rgb', 'mask'))})")
     return tuple(f for f in _FIELDS if f in asked or f in ("rgb", "mask"))
+
+
+def _view_lights(view_lights, b: int, device, dtype) -> list:
+    """``render``'s ``view_lights`` -> one ``(kind, vector (B, 3), color (B, 3))`` per light slot."""
+    if isinstance(view_lights, (str, bytes)) or not hasattr(view_lights, "__len__") or len(view_lights) != b:
+        got = len(view_lights) if hasattr(view_lights, "__len__") else type(view_lights).__name__
+        raise TexreliefError(f"render(): view_lights must hold the lights of each of the {b} views, got {got}")
+    per_view = [tuple(v) if isinstance(v, (list, tuple)) else v for v in view_lights]
+    for i, v in enumerate(per_view):
+        check_lights(v, f"view_lights[{i}]")
+        if len(v) != len(per_view[0]) or any(a.type != c.type for a, c in zip(v, per_view[0])):
+            raise TexreliefError(f"render(): view_lights[{i}] has lights "
+                                 f"{[lt.type for lt in v]} but view_lights[0] has {[lt.type for lt in per_view[0]]} "
+                                 "(every view needs as many lights, light k of the same type)")
+    out = []
+    for k, first in enumerate(per_view[0]):
+        vec = [lt.as_shading()[1] for lt in (v[k] for v in per_view)]
+        col = [lt.color for lt in (v[k] for v in per_view)]
+        out.append((first.type, torch.tensor(vec, dtype=dtype, device=device),
+                    torch.tensor(col, dtype=dtype, device=device)))
+    return out
 
 
 def _new_image(name: str, b: int, h: int, w: int, dtype, device) -> torch.Tensor:
@@ -571,8 +599,11 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     albedo = maps["albedo"]
     ao = maps.get("ao")
     ph = scene.phong
-    lights = [lt.as_shading() for lt in scene.lights]
-    if _compile.enabled():
+    if prep.view_lights is not None:  # the lights of each view, their numbers repeated over its pixels
+        lights = [(k, per_pixel(v[sl], surf.counts), per_pixel(c[sl], surf.counts)) for k, v, c in prep.view_lights]
+    else:
+        lights = [lt.as_shading() for lt in scene.lights]
+    if _compile.enabled() and prep.view_lights is None:
         # compiled, a light's numbers go in as tensors: as Python floats in a list Dynamo would make
         # them constants of the graph and compile it again for every new light (a dataset whose
         # samples each have their own light recompiled every sample, 2.5 s, until its limit)

@@ -56,6 +56,21 @@ class Light:
         return (self.type, self.position if self.type == "point" else self.direction, self.color)
 
 
+def check_lights(lights, name: str) -> None:
+    """Check a non-empty sequence of :class:`Light` (``SceneError`` naming ``name[i].field``)."""
+    if isinstance(lights, (str, bytes)) or not hasattr(lights, "__len__") or not lights:
+        raise SceneError(f"{name}: expected a non-empty sequence of lights, got {lights!r}")
+    for i, lt in enumerate(lights):
+        if not isinstance(lt, Light):
+            raise SceneError(f"{name}[{i}]: expected a Light, got {type(lt).__name__}")
+        check_choice(lt.type, f"{name}[{i}].type", LIGHT_TYPES)
+        check_vec(list(lt.color), f"{name}[{i}].color", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
+        check_vec(list(lt.position), f"{name}[{i}].position", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
+        d = check_vec(list(lt.direction), f"{name}[{i}].direction", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
+        if lt.type == "directional":
+            _check_direction(d, f"{name}[{i}].direction")
+
+
 @dataclass(frozen=True)
 class Parallax:
     """``mode`` one of none, offset, offset_limited, steep, occlusion, relief; ``layers``
@@ -135,15 +150,7 @@ class Scene:
         check_range(self.phong.ks, "phong.ks", 0, MAX_MAGNITUDE)
         check_range(self.phong.shininess, "phong.shininess", 0, MAX_MAGNITUDE)
         check_choice(self.phong.model, "phong.model", PHONG_MODELS)
-        if not self.lights:
-            raise SceneError("lights: expected at least one light")
-        for i, lt in enumerate(self.lights):
-            check_choice(lt.type, f"lights[{i}].type", LIGHT_TYPES)
-            check_vec(list(lt.color), f"lights[{i}].color", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
-            check_vec(list(lt.position), f"lights[{i}].position", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
-            d = check_vec(list(lt.direction), f"lights[{i}].direction", lo=-MAX_MAGNITUDE, hi=MAX_MAGNITUDE)
-            if lt.type == "directional":
-                _check_direction(d, f"lights[{i}].direction")
+        check_lights(self.lights, "lights")
         check_vec(list(self.background), "image.background", lo=0, hi=1)
         check_samples(self.samples)
         check_choice(self.filtering, "filtering", FILTERS)
