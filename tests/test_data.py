@@ -129,23 +129,25 @@ def test_samples_sharing_a_scene_render_in_one_call_by_default(monkeypatch):
     render_samples(shared, range(5), batch_size=2)
     assert calls == [(5, 2)]
     calls.clear()
-    apart = tiny(height_scale=[0.1, 0.3])  # a height scale drawn per sample: no two share a scene
+    # a height scale drawn per sample, which parallax reads (per view it is for displaced grids only)
+    apart = tiny(materials=[{"preset": "bricks", "size": 16}], height_scale=[0.1, 0.3], parallax={"mode": "offset"})
     render_samples(apart, range(3))
     assert [n for n, _ in calls] == [1, 1, 1]
 
 
-def test_samples_lit_differently_render_together_by_material_in_request_order(monkeypatch):
-    """Samples that differ only in their light (drawn per sample by default) render in one call,
-    each view with its own light, grouped by material wherever they are in the request; the list
-    keeps the request's order, and each sample is the one rendered alone, bit for bit."""
+def test_samples_of_their_own_light_and_height_render_together_by_material_in_request_order(monkeypatch):
+    """Samples that differ only in their light and height scale (both drawn per sample by default)
+    render in one call, each view with its own (view_lights, view_height_scales), grouped by
+    material wherever they are in the request; the list keeps the request's order, and each
+    sample is the one rendered alone, bit for bit (a height scale of 0 among them too)."""
     import texrelief.data as D
     calls = []
     real = D.render
 
     def spy(scene, cams, **kw):
-        calls.append((scene.material.name, len(cams), len(kw["view_lights"])))
+        calls.append((scene.material.name, len(cams), len(kw["view_lights"]), len(kw["view_height_scales"])))
         return real(scene, cams, **kw)
-    s = tiny(height_scale=0.2)  # two materials, lights drawn per sample
+    s = tiny(height_scale=[0.0, 0.4])  # two materials; lights and height scales drawn per sample
     order = [7, 2, 5, 0, 3, 6, 1, 4]
     with monkeypatch.context() as m:
         m.setattr(D, "render", spy)
@@ -153,7 +155,8 @@ def test_samples_lit_differently_render_together_by_material_in_request_order(mo
     mats = [D.draw(s, i).material for i in order]
     names = [s.materials[k]["name"] for k in mats]
     assert len({D.draw(s, i).light_position for i in order}) == 8 and len(set(names)) == 2
-    assert sorted(calls) == sorted((n, names.count(n), names.count(n)) for n in set(names))  # a call a material
+    assert len({D.draw(s, i).height_scale for i in order}) == 8
+    assert sorted(calls) == sorted((n,) + (names.count(n),) * 3 for n in set(names))  # a call a material
     assert [smp["index"] for smp in got] == order
     for i, smp in zip(order, got):
         alone = render_samples(s, [i])[0]

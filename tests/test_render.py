@@ -669,3 +669,46 @@ def test_view_lights_are_checked_naming_the_view_and_the_light():
     for lights, msg in cases:
         with pytest.raises(TexreliefError, match=msg):
             render(scene, cams, view_lights=lights)
+
+
+@pytest.mark.parametrize("normal", ["map", "geometry"])
+def test_view_height_scales_displace_each_view_as_a_scene_of_its_scale_does(normal):
+    """render(..., view_height_scales=...): each view displaced by its own height scale (0 among
+    them) is the render of that view with that scale as scene.height_scale, bit for bit (every
+    buffer; geometry normals from each view's own lattice), in chunks; estimate_memory counts one
+    lattice a view."""
+    from dataclasses import replace
+
+    from texrelief.render import estimate_memory
+    scene = Scene(material=Material.preset("stones", size=32), grid=14, normal=normal)
+    cams = Cameras.orbit(4, elevation=35, distance=3.0, width=28, height=24)
+    scales = [0.1, 0.35, 0.0, 0.2]
+    got = render(scene, cams, view_height_scales=scales, batch_size=3)
+    for i, s in enumerate(scales):
+        alone = render(replace(scene, height_scale=s), cams[i:i + 1])
+        for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
+            assert torch.equal(getattr(got, f)[i], getattr(alone, f)[0]), (i, f)
+    assert not torch.equal(got.depth[0], got.depth[1])  # (the scales do change the geometry)
+    one, per_view = (estimate_memory(scene, cams, 4, lattices=k)["maps_and_grid"] for k in (None, 4))
+    assert per_view - one == 3 * 15 * 15 * 4 * (4 if normal == "geometry" else 1)
+
+
+def test_view_height_scales_are_checked_and_kept_to_displaced_grids():
+    from dataclasses import replace
+
+    from texrelief import TexreliefError
+    from texrelief.scene import Shadows
+    scene = Scene(material=Material.preset("bricks", size=16), grid=4)
+    cams = Cameras.orbit(2, width=8, height=6)
+    for scales, msg in (([0.1], "view_height_scales must hold the height scale of each of the 2 views, got 1"),
+                        (0.2, "view_height_scales must hold the height scale of each of the 2 views, got float"),
+                        ([0.1, -0.1], r"view_height_scales\[1\]: expected a value in \[0"),
+                        ([float("nan"), 0.1], r"view_height_scales\[0\]")):
+        with pytest.raises(TexreliefError, match=msg):
+            render(scene, cams, view_height_scales=scales)
+    for other, why in ((replace(scene, displace=False, parallax=Parallax(mode="offset")), "this scene has parallax"),
+                       (replace(scene, shadows=Shadows(enabled=True)), "this scene has shadows"),
+                       (replace(scene, grid=4095), "this scene has a streamed grid")):  # (2 x 4096^2 heights)
+        with pytest.raises(TexreliefError, match=why):
+            render(other, cams, view_height_scales=[0.1, 0.2])
+    assert torch.equal(render(scene, cams, view_height_scales=torch.tensor([0.2, 0.2])).rgb, render(scene, cams).rgb)

@@ -37,6 +37,7 @@ import torch
 
 from ._checks import TexreliefError, check_int, usable_device
 from .cameras import Cameras
+from .grid import LAZY_VERTICES
 from .materials import Material
 from .render import render
 from .scene import Light, Parallax, Scene, material_from_dict, parallax_to_dict, scene_to_dict
@@ -88,10 +89,14 @@ class SampleParams:
     light_position: tuple
     light_color: tuple
 
-    def batch_key(self) -> tuple:
-        """Samples with equal keys share a :class:`Scene` but for their light, and render in one call
-        (each view with its own light, ``render``'s ``view_lights``)."""
-        return (self.material, self.normal, self.parallax, self.width, self.height, self.height_scale)
+    def batch_key(self, heights_per_view: bool = True) -> tuple:
+        """Samples with equal keys share a :class:`Scene` but for their light and height scale, and
+        render in one call (each view with its own, ``render``'s ``view_lights`` and
+        ``view_height_scales``). A height scale of its own splits a sample off where parallax
+        reads it or ``heights_per_view`` is False (a streamed grid), and a scale of 0 (flat
+        geometry) goes with the others of 0."""
+        own = self.height_scale if self.parallax != "none" or not heights_per_view else self.height_scale == 0
+        return (self.material, self.normal, self.parallax, self.width, self.height, own)
 
 
 def draw(spec: Spec, index: int) -> SampleParams:
@@ -158,14 +163,15 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
                    compile: bool = False) -> list:
     """Render samples ``indices`` -> a list of sample dicts (the module docstring), in order.
 
-    The samples that share a scene but for their light (material, modes, size and height scale:
+    The samples that share a scene but for their light and height scale (material, modes and size:
     :meth:`SampleParams.batch_key`), wherever they are in ``indices``, are rendered in one
-    :func:`render` call, each view with its own light (``view_lights``), ``batch_size`` views at
-    a time (default: render's own chunks, as many views as fit its memory budget; on the CPU 16
-    samples of one scene rendered together take ~0.8x the time of 16 one at a time on one thread,
-    ~0.6x on two); the list is in the order of ``indices``. The samples agree with those rendered
-    one at a time to float rounding. ``compile`` is render's (the samples then agree with eager
-    ones to ~1e-4, not bit for bit).
+    :func:`render` call, each view with its own light and height scale (``view_lights``,
+    ``view_height_scales``; with parallax, samples of one height scale only), ``batch_size``
+    views at a time (default: render's own chunks, as many views as fit its memory budget; on the
+    CPU 16 samples of one scene rendered together take ~0.8x the time of 16 one at a time on one
+    thread, ~0.6x on two); the list is in the order of ``indices``. Each sample is the one
+    rendered alone, bit for bit. ``compile`` is render's (the samples then agree with eager ones
+    to ~1e-4, not bit for bit).
 
     Example:
         >>> spec = spec_from_dict({"grid": 4, "image": {"width": 16, "height": 12}})
@@ -174,20 +180,27 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
     """
     device = torch.device(device or "cpu")
     params = [draw(spec, i) for i in indices]
+    # displaced lattices of one height scale a view: at most LAZY_VERTICES heights a call
+    per_call = LAZY_VERTICES // (spec.grid + 1) ** 2
     groups: dict = {}  # batch key -> positions in params, in order
     for k, p in enumerate(params):
-        groups.setdefault(p.batch_key(), []).append(k)
+        groups.setdefault(p.batch_key(per_call >= 1), []).append(k)
     out = [None] * len(params)
-    for at in groups.values():
-        group = [params[k] for k in at]
-        scenes = [make_scene(spec, p, device) for p in group]  # (each sample's own, for its record)
-        cams = make_cameras(group, device)
-        res = render(scenes[0], cams, batch_size=batch_size, outputs=SAMPLE_OUTPUTS, compile=compile,
-                     view_lights=[sc.lights for sc in scenes])
-        ks, es = cams.intrinsics(), cams.extrinsics()
-        for b, (k, p) in enumerate(zip(at, group)):
-            out[k] = _sample(spec, p, scenes[b], cams[b], res, b, ks[b], es[b])
-        del res
+    for key, at_all in groups.items():
+        heights = key[2] == "none" and per_call >= 1  # (no parallax: the height scales go per view)
+        step = per_call if heights else len(at_all)
+        for c0 in range(0, len(at_all), step):
+            at = at_all[c0:c0 + step]
+            group = [params[k] for k in at]
+            scenes = [make_scene(spec, p, device) for p in group]  # (each sample's own, for its record)
+            cams = make_cameras(group, device)
+            res = render(scenes[0], cams, batch_size=batch_size, outputs=SAMPLE_OUTPUTS, compile=compile,
+                         view_lights=[sc.lights for sc in scenes],
+                         view_height_scales=[p.height_scale for p in group] if heights else None)
+            ks, es = cams.intrinsics(), cams.extrinsics()
+            for b, (k, p) in enumerate(zip(at, group)):
+                out[k] = _sample(spec, p, scenes[b], cams[b], res, b, ks[b], es[b])
+            del res
     return out
 
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 
 from . import _compile
-from ._checks import TexreliefError, usable_device
+from ._checks import TexreliefError, check_range, usable_device
 from ._compile import compiling
 from .allocator import release_free_memory
 from .cameras import Cameras
@@ -21,7 +21,7 @@ from .parallax import inside_unit_square, parallax_uv, tangent_view
 from .mipmap import build_mips, lod_from_derivatives, sample_anisotropic, sample_trilinear
 from .raster import _quads_per_block, _triangles_per_block, fine_grid, rasterize_grid
 from .sampling import PaddedMap, PointSampler, aligned_channels, prepare, prepare_packed
-from .scene import Scene, check_lights
+from .scene import MAX_MAGNITUDE, Scene, check_lights
 from .shading import shade_pixels
 from .shadows import shadow_factor, tangent_light
 
@@ -79,16 +79,19 @@ def lazy_heights(scene: Scene) -> bool:
     return (scene.grid + 1) ** 2 * mat.batch_size > LAZY_VERTICES
 
 
-def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32, outputs=None) -> dict:
+def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32, outputs=None,
+                    lattices: int | None = None) -> dict:
     """Bytes a render needs: ``outputs`` (all views; of the buffers named in ``outputs``, as
-    :func:`render` takes it), ``maps_and_grid``, ``chunk`` (one chunk in flight) and their ``total``."""
+    :func:`render` takes it), ``maps_and_grid``, ``chunk`` (one chunk in flight) and their ``total``.
+    ``lattices``: the displaced grids stored (default: one a material element; :func:`render`'s
+    ``view_height_scales`` stores one a view)."""
     floats = sum(max(_FIELDS[f], 1) for f in _outputs(outputs) if f != "mask")
     fb = torch.finfo(dtype).bits // 8
     hw = cameras.width * cameras.height
     b = len(cameras)
     mat = scene.material
     maps = sum(getattr(mat, n)[0].numel() * mat.batch_size for n in ("albedo", "height", "normal", "ao")) * fb * 2
-    lattice = (scene.grid + 1) ** 2 * fb * (mat.batch_size if scene.displaced else 1)
+    lattice = (scene.grid + 1) ** 2 * fb * ((lattices or mat.batch_size) if scene.displaced else 1)
     if lazy_heights(scene):  # no heights (nor normals) kept; a block of rows at a time is in the chunk's fixed bytes
         lattice = 0
     elif scene.normal == "geometry" and scene.displaced:
@@ -102,7 +105,7 @@ def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch
 
 def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=torch.float32,
                batch_size: int | None = None, outputs=None, budget: str | None = None,
-               compile: bool = False) -> int:
+               compile: bool = False, lattices: int | None = None) -> int:
     """Views per chunk that keep :func:`estimate_memory` under ``max_memory`` bytes (``compile``:
     for a compiled render, whose default chunks on a CPU are wider, see
     :data:`PIXELS_PER_CHUNK_COMPILED`).
@@ -126,9 +129,9 @@ def plan_batch(scene: Scene, cameras: Cameras, max_memory: int | None, dtype=tor
     bs = min(bs, b)
     if max_memory is None:
         return bs
-    while bs > 1 and estimate_memory(scene, cameras, bs, dtype, outputs)["total"] > max_memory:
+    while bs > 1 and estimate_memory(scene, cameras, bs, dtype, outputs, lattices)["total"] > max_memory:
         bs //= 2
-    est = estimate_memory(scene, cameras, bs, dtype, outputs)
+    est = estimate_memory(scene, cameras, bs, dtype, outputs, lattices)
     if est["total"] > max_memory:
         gib = 1 << 30
         raise TexreliefError(
@@ -212,7 +215,7 @@ HEIGHTFIELD_KEPT = 1 << 21
 class _Prepared:
     """Per-render state shared by every chunk: padded maps, heightfield, vertex normals."""
 
-    def __init__(self, scene: Scene, device, dtype):
+    def __init__(self, scene: Scene, device, dtype, height_scales: list | None = None):
         mat = scene.material.to(device=device, dtype=dtype)  # (the material itself where it is there already)
         self.flip_green = mat.flip_green
         self.view_lights = None  # (render's view_lights: one (kind, vector (B, 3), color (B, 3)) per light)
@@ -237,7 +240,8 @@ class _Prepared:
                         for maps, layout in groups]
             return [(build_mips(torch.cat(maps, 1)), layout) for maps, layout in groups]  # a mip chain per group
         self.groups = mat._cached(("maps", scene.filtering, tuple(names)), names, packed)
-        displaced = scene.displaced and scene.height_scale != 0 and "height" in mat.given
+        nonzero = any(x != 0 for x in height_scales) if height_scales is not None else scene.height_scale != 0
+        displaced = scene.displaced and nonzero and "height" in mat.given
         geometry = displaced and scene.normal == "geometry"
 
         # a huge grid keeps no heights (nor vertex normals): they are sampled where used (see
@@ -251,6 +255,17 @@ class _Prepared:
             return hf, (vertex_normals(hf) if geometry and not lazy else None)
         hf_key = ("heightfield", scene.grid, displaced, geometry, float(scene.height_scale), lazy) \
             if not isinstance(scene.height_scale, torch.Tensor) and (scene.grid + 1) ** 2 <= HEIGHTFIELD_KEPT else None
+        if height_scales is not None and displaced:
+            # one lattice a view: the unit heights (scale 1: rows * 1.0, exact) times each view's scale,
+            # the same product as each view's own render computes (rows * its scale)
+            def unit_heights():
+                return make_heightfield(scene.grid, self.height, 1.0, device, dtype), None
+            unit = (mat._cached(("heightfield", scene.grid, True, False, 1.0, False), ("height",), unit_heights)
+                    if (scene.grid + 1) ** 2 <= HEIGHTFIELD_KEPT else unit_heights())[0]
+            s = torch.tensor(height_scales, dtype=dtype, device=device)
+            self.hf = Heightfield(scene.grid, unit.y * s[:, None, None])
+            self.vnormals = vertex_normals(self.hf) if geometry else None
+            return
         self.hf, self.vnormals = heightfield() if hf_key is None else mat._cached(hf_key, ("height",), heightfield)
 
     def heightfield(self, sl: slice) -> Heightfield:
@@ -269,7 +284,8 @@ def _take(pm, sl: slice):
 
 def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: int | None = None,
            keep_gbuffer: bool = False, progress=None, compile: bool = False,
-           max_memory: int | None = None, outputs=None, view_lights=None) -> RenderResult:
+           max_memory: int | None = None, outputs=None, view_lights=None,
+           view_height_scales=None) -> RenderResult:
     """Render every camera of ``cameras`` of ``scene``.
 
     Args:
@@ -297,6 +313,11 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
             :class:`~texrelief.scene.Light`, as many in each, light k of the same type in every
             view (so that views lit differently still render in one call; a dataset's samples
             each with its own light, for one).
+        view_height_scales: the height scale of each view, in place of ``scene.height_scale``: B
+            numbers >= 0, each view then rendered as with its own as the scene's, bit for bit
+            (a view of 0 among others: to float rounding with ``normal: geometry``). For displaced
+            grids: not with parallax or self-shadowing, nor where the B lattices would be more than
+            :data:`~texrelief.grid.LAZY_VERTICES` heights (a streamed grid).
 
     Returns:
         A :class:`RenderResult` on the scene's device and dtype.
@@ -331,14 +352,16 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         raise TexreliefError(f"render(): batch_size must be >= 1, got {batch_size}")
     fields = _outputs(outputs)
     lights = None if view_lights is None else _view_lights(view_lights, b, device, dtype)
-    batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields, compile=compile)
+    scales = None if view_height_scales is None else _view_height_scales(view_height_scales, scene, b)
+    lattices = None if scales is None else b
+    batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields, compile=compile, lattices=lattices)
     if max_memory is None:  # no budget: still within what the device has, split or refused before any work
         free = available_memory(device)
-        if estimate_memory(scene, cameras, batch_size, dtype, fields)["total"] > free:
+        if estimate_memory(scene, cameras, batch_size, dtype, fields, lattices)["total"] > free:
             batch_size = plan_batch(scene, cameras, free, dtype, batch_size, fields,
-                                    budget=f"the memory available on {device}", compile=compile)
+                                    budget=f"the memory available on {device}", compile=compile, lattices=lattices)
     with _flush_denormals(), compiling(compile):
-        prep = _Prepared(scene, device, dtype)
+        prep = _Prepared(scene, device, dtype, scales)
         prep.view_lights = lights
         if batch_size >= b:
             res = _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer, fields)
@@ -347,7 +370,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
             return res
         gb = None
         ahead = _raster_ahead(scene, cameras, batch_size, device)
-        if ahead and max_memory is not None and estimate_memory(scene, cameras, batch_size, dtype, fields)["total"] \
+        if ahead and max_memory is not None and estimate_memory(scene, cameras, batch_size, dtype, fields,
+                                                                lattices)["total"] \
                 + _ahead_bytes(cameras, ahead, batch_size) > max_memory:
             ahead = 0  # (outside the plan: within the budget only where it leaves room for them)
         hw = cameras.height * cameras.width
@@ -411,6 +435,23 @@ def _outputs(outputs) -> tuple:
         raise TexreliefError(f"render(): unknown output {unknown[0]} in outputs (expected some of "
                              f"{', '.join(f for f in _FIELDS if f not in ('rgb', 'mask'))})")
     return tuple(f for f in _FIELDS if f in asked or f in ("rgb", "mask"))
+
+
+def _view_height_scales(scales, scene: Scene, b: int) -> list:
+    """``render``'s ``view_height_scales`` -> B floats, checked (see :func:`render`)."""
+    if isinstance(scales, (str, bytes)) or not hasattr(scales, "__len__") or len(scales) != b:
+        got = len(scales) if hasattr(scales, "__len__") else type(scales).__name__
+        raise TexreliefError(f"render(): view_height_scales must hold the height scale of each of the {b} views, "
+                             f"got {got}")
+    out = [check_range(x, f"view_height_scales[{i}]", 0, MAX_MAGNITUDE) for i, x in enumerate(
+        scales.tolist() if isinstance(scales, torch.Tensor) else scales)]
+    why = ("parallax" if scene.parallax.mode != "none" else "shadows" if scene.shadows.enabled
+           else "a streamed grid" if (scene.grid + 1) ** 2 * b > LAZY_VERTICES else None)
+    if why is not None:
+        raise TexreliefError(f"render(): view_height_scales is for displaced grids without parallax or shadows, "
+                             f"and of at most {LAZY_VERTICES} lattice heights in all; this scene has {why}: "
+                             "render each height scale in a call of its own")
+    return [float(x) for x in out]
 
 
 def _view_lights(view_lights, b: int, device, dtype) -> list:
