@@ -473,8 +473,8 @@ def add_cli(sub) -> None:
     p.add_argument("--device", default="cpu",
                    help="torch device (default cpu; 'cuda' under torchrun means cuda:$LOCAL_RANK)")
     p.add_argument("--batch", type=int, default=None, metavar="N",
-                   help="views rendered at once when samples share a scene (default: all of them, "
-                        "in render's memory-bounded chunks)")
+                   help="views rendered at once when samples share a material, modes and size (default: "
+                        "all of them, in render's memory-bounded chunks)")
     p.add_argument("--uncompressed", action="store_true", help="store the .npz members without deflate (faster, "
                                                                "about 2x larger)")
     p.add_argument("--threads", type=int, default=None, metavar="N",
