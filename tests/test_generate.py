@@ -76,6 +76,22 @@ def test_webdataset_reads_back_every_sample(tmp_path):
     assert first["json"]["index"] == 0
 
 
+def test_the_encoding_threads_write_the_samples_in_order_whatever_their_number(tmp_path, monkeypatch):
+    """generate encodes a chunk's samples in generate.ENCODE_THREADS threads while the next chunk
+    renders: the shards are the same bytes with one, two or five of them (samples in order)."""
+    import texrelief.generate as G
+    spec = spec_from_dict(TINY)
+    monkeypatch.setattr(G, "RENDER_CHUNK", 3)  # (several chunks a shard, a partial one last)
+    digests = []
+    for n in (1, 2, 5):
+        monkeypatch.setattr(G, "ENCODE_THREADS", n)
+        out = tmp_path / f"ds{n}"
+        generate(spec, out, count=11, shard_size=7, progress=False, log=lambda m: None)
+        digests.append([hashlib.sha256((out / f).read_bytes()).hexdigest()
+                        for f in ("shard-000000.tar", "shard-000001.tar")])
+    assert digests[0] == digests[1] == digests[2]
+
+
 def test_same_seed_same_bytes_and_any_layout_same_samples(tmp_path):
     spec = spec_from_dict(TINY)
     quiet = dict(progress=False, log=lambda m: None)

@@ -56,6 +56,11 @@ FORMAT = "texrelief-webdataset/1"
 MANIFEST = "manifest.json"
 #: samples rendered per render_samples call inside a shard
 RENDER_CHUNK = 8
+#: threads encoding the samples (PNG and deflate, which free the GIL) while the next chunk renders:
+#: a sample's deflated npz costs ~2.5x its rendering on one core, so one encoder held generate back
+#: (2-core AMD machine, 96 samples of the built-in spec: 20.3-21.5 samples/s with 2, 15.4-16.0 with
+#: 1, 20.0-20.4 with 3)
+ENCODE_THREADS = 2
 #: a temporary file untouched for this long belongs to a dead run (any host) and is removed
 STALE_TMP_S = 600
 #: test hook: ``TEXRELIEF_FAULT_AT=POINT:N`` ends the process (``os._exit(FAULT_EXIT)``, no clean-up, as a
@@ -385,8 +390,9 @@ def _write_shard(out, lay: Layout, s: int, run: str, spec, device, batch_size, c
             hf = _HashingFile(raw)
             # fixed mtime, user and mode: the same samples give the same tar bytes
             with wds.TarWriter(hf, encoder=False, mtime=0, user="texrelief", group="texrelief") as tw:
-                # PNG and deflate (which free the GIL) of one chunk overlap the rendering of the next
-                pool, pending = ThreadPoolExecutor(1), deque()
+                # PNG and deflate (which free the GIL) of one chunk overlap the rendering of the next; the
+                # samples are written in order whichever thread encoded them
+                pool, pending = ThreadPoolExecutor(ENCODE_THREADS), deque()
                 try:
                     for c0 in range(r.start, r.stop, RENDER_CHUNK):
                         for smp in render_samples(spec, range(c0, min(c0 + RENDER_CHUNK, r.stop)), device,
@@ -478,8 +484,9 @@ def add_cli(sub) -> None:
     p.add_argument("--uncompressed", action="store_true", help="store the .npz members without deflate (faster, "
                                                                "about 2x larger)")
     p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="CPU threads for torch (default: all cores but one, which encodes the PNG and npz members; "
-                        "on many cores, several processes with --num-shards beat one with many threads)")
+                   help="CPU threads for torch (default: all cores but one, left to the two threads that encode "
+                        "the PNG and npz members; on many cores, several processes with --num-shards beat one with "
+                        "many threads)")
     p.add_argument("--compile", action="store_true",
                    help="render through torch.compile: the first shard pays tens of seconds of compilation, then "
                         "samples render ~1.5x faster on a CPU (equal to eager ones to ~1e-4, not bit for bit)")
