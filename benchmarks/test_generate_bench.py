@@ -3,8 +3,8 @@
 Run ``pytest benchmarks/test_generate_bench.py --benchmark-only`` (conftest.py: device, threads;
 ``TEXRELIEF_BENCH_COUNT`` samples per round, default 16). Each round renders the samples into a
 fresh folder in shards of 8; the materials are made before the timed part. ``extra_info`` holds
-``samples_per_s`` (from the median) and the machine record. The encoder thread of ``generate``
-wants a core of its own: compare threads1 with threads2 on a 2-core machine.
+``samples_per_s`` (from the median) and the machine record. The encoding threads of ``generate``
+want a core of their own: compare threads1 with threads2 on a 2-core machine.
 ``TEXRELIEF_BENCH_COMPILE=1`` adds the ``compile=True`` variants (``generate --compile``),
 compiled in an untimed first round (at the round's thread count: Inductor compiles for it).
 """
