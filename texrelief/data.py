@@ -186,8 +186,8 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
     for k, p in enumerate(params):
         groups.setdefault(p.batch_key(per_call >= 1), []).append(k)
     out = [None] * len(params)
-    for key, at_all in groups.items():
-        heights = key[2] == "none" and per_call >= 1  # (no parallax: the height scales go per view)
+    for at_all in groups.values():
+        heights = params[at_all[0]].parallax == "none" and per_call >= 1  # (no parallax: the scales go per view)
         step = per_call if heights else len(at_all)
         for c0 in range(0, len(at_all), step):
             at = at_all[c0:c0 + step]

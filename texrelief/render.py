@@ -215,10 +215,10 @@ HEIGHTFIELD_KEPT = 1 << 21
 class _Prepared:
     """Per-render state shared by every chunk: padded maps, heightfield, vertex normals."""
 
-    def __init__(self, scene: Scene, device, dtype, height_scales: list | None = None):
+    def __init__(self, scene: Scene, device, dtype, height_scales: list | None = None, view_lights: list | None = None):
         mat = scene.material.to(device=device, dtype=dtype)  # (the material itself where it is there already)
         self.flip_green = mat.flip_green
-        self.view_lights = None  # (render's view_lights: one (kind, vector (B, 3), color (B, 3)) per light)
+        self.view_lights = view_lights  # (render's: None, or one (kind, vector (B, 3), color (B, 3)) a light)
         # the padded maps and the heightfield are kept by the material for its next render (see
         # Material._cached): a render of one view of the default scene is ~10% faster for it
         self.height = mat._cached(("height",), ("height",), lambda: prepare(mat.height))
@@ -249,24 +249,22 @@ class _Prepared:
         lazy = lazy_heights(scene)
         self.lazy_normals = lazy and geometry
 
-        def heightfield():
-            hf = make_heightfield(scene.grid, self.height if displaced else None, scene.height_scale, device, dtype,
-                                  lazy=lazy)
-            return hf, (vertex_normals(hf) if geometry and not lazy else None)
-        hf_key = ("heightfield", scene.grid, displaced, geometry, float(scene.height_scale), lazy) \
-            if not isinstance(scene.height_scale, torch.Tensor) and (scene.grid + 1) ** 2 <= HEIGHTFIELD_KEPT else None
+        def kept(scale, normals: bool):
+            """The heightfield of ``scale`` (and its vertex normals), kept by the material where it may be."""
+            def build():
+                hf = make_heightfield(scene.grid, self.height if displaced else None, scale, device, dtype, lazy=lazy)
+                return hf, (vertex_normals(hf) if normals and not lazy else None)
+            if isinstance(scale, torch.Tensor) or (scene.grid + 1) ** 2 > HEIGHTFIELD_KEPT:
+                return build()
+            return mat._cached(("heightfield", scene.grid, displaced, normals, float(scale), lazy), ("height",), build)
         if height_scales is not None and displaced:
             # one lattice a view: the unit heights (scale 1: rows * 1.0, exact) times each view's scale,
             # the same product as each view's own render computes (rows * its scale)
-            def unit_heights():
-                return make_heightfield(scene.grid, self.height, 1.0, device, dtype), None
-            unit = (mat._cached(("heightfield", scene.grid, True, False, 1.0, False), ("height",), unit_heights)
-                    if (scene.grid + 1) ** 2 <= HEIGHTFIELD_KEPT else unit_heights())[0]
             s = torch.tensor(height_scales, dtype=dtype, device=device)
-            self.hf = Heightfield(scene.grid, unit.y * s[:, None, None])
+            self.hf = Heightfield(scene.grid, kept(1.0, False)[0].y * s[:, None, None])
             self.vnormals = vertex_normals(self.hf) if geometry else None
-            return
-        self.hf, self.vnormals = heightfield() if hf_key is None else mat._cached(hf_key, ("height",), heightfield)
+        else:
+            self.hf, self.vnormals = kept(scene.height_scale, geometry)
 
     def heightfield(self, sl: slice) -> Heightfield:
         """The heightfield of the views ``sl`` (itself where one is shared by every view)."""
@@ -361,8 +359,7 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
             batch_size = plan_batch(scene, cameras, free, dtype, batch_size, fields,
                                     budget=f"the memory available on {device}", compile=compile, lattices=lattices)
     with _flush_denormals(), compiling(compile):
-        prep = _Prepared(scene, device, dtype, scales)
-        prep.view_lights = lights
+        prep = _Prepared(scene, device, dtype, scales, lights)
         if batch_size >= b:
             res = _render_samples(scene, prep, cameras, slice(0, b), keep_gbuffer, fields)
             if progress is not None:
@@ -437,12 +434,16 @@ def _outputs(outputs) -> tuple:
     return tuple(f for f in _FIELDS if f in asked or f in ("rgb", "mask"))
 
 
+def _check_per_view(values, b: int, name: str, what: str) -> None:
+    """``render``'s per-view arguments: a sequence of ``b`` items (not a string)."""
+    if isinstance(values, (str, bytes)) or not hasattr(values, "__len__") or len(values) != b:
+        got = len(values) if hasattr(values, "__len__") else type(values).__name__
+        raise TexreliefError(f"render(): {name} must hold {what} of each of the {b} views, got {got}")
+
+
 def _view_height_scales(scales, scene: Scene, b: int) -> list:
     """``render``'s ``view_height_scales`` -> B floats, checked (see :func:`render`)."""
-    if isinstance(scales, (str, bytes)) or not hasattr(scales, "__len__") or len(scales) != b:
-        got = len(scales) if hasattr(scales, "__len__") else type(scales).__name__
-        raise TexreliefError(f"render(): view_height_scales must hold the height scale of each of the {b} views, "
-                             f"got {got}")
+    _check_per_view(scales, b, "view_height_scales", "the height scale")
     out = [check_range(x, f"view_height_scales[{i}]", 0, MAX_MAGNITUDE) for i, x in enumerate(
         scales.tolist() if isinstance(scales, torch.Tensor) else scales)]
     why = ("parallax" if scene.parallax.mode != "none" else "shadows" if scene.shadows.enabled
@@ -456,9 +457,7 @@ def _view_height_scales(scales, scene: Scene, b: int) -> list:
 
 def _view_lights(view_lights, b: int, device, dtype) -> list:
     """``render``'s ``view_lights`` -> one ``(kind, vector (B, 3), color (B, 3))`` per light slot."""
-    if isinstance(view_lights, (str, bytes)) or not hasattr(view_lights, "__len__") or len(view_lights) != b:
-        got = len(view_lights) if hasattr(view_lights, "__len__") else type(view_lights).__name__
-        raise TexreliefError(f"render(): view_lights must hold the lights of each of the {b} views, got {got}")
+    _check_per_view(view_lights, b, "view_lights", "the lights")
     per_view = [tuple(v) if isinstance(v, (list, tuple)) else v for v in view_lights]
     for i, v in enumerate(per_view):
         check_lights(v, f"view_lights[{i}]")
