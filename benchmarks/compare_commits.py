@@ -4,6 +4,7 @@
     python benchmarks/compare_commits.py c43b411 . --compile --threads 2
     python benchmarks/compare_commits.py HEAD~1 . --image-only --rounds 15
     python benchmarks/compare_commits.py HEAD~1 . --parallax occlusion --compile     # flat bricks, 32 layers
+    python benchmarks/compare_commits.py 9d4bd30 . --samples 8      # render_samples of the built-in spec
 
 On a shared machine two runs of the benchmark suite minutes apart can differ by 10-30%; timing
 each commit's render in turn, round after round, in the same process exposes them all to the
@@ -51,6 +52,9 @@ def main():
     ap.add_argument("--image-only", action="store_true", help="render(..., outputs=()) where a commit has it")
     ap.add_argument("--parallax", default=None, help="a parallax mode, 32 layers, on the flat bricks preset "
                     "(the parallax benchmarks' scene) instead of the default scene")
+    ap.add_argument("--samples", type=int, default=None, metavar="N",
+                    help="instead of a render: render_samples of the built-in spec's samples 0..N-1 (the dataset "
+                         "path; ms per sample)")
     args = ap.parse_args()
     import torch
     torch.set_num_threads(args.threads)
@@ -65,6 +69,13 @@ def main():
                 # the process runs, decide whether a render's large blocks pay fresh page faults,
                 # differently for each commit (see the README, "Freed buffers kept")
                 tr.tune_allocator()
+            if args.samples:
+                data = importlib.import_module(f"{tr.__name__}.data")
+                spec = data.default_spec()
+                data.render_samples(spec, range(args.samples), compile=args.compile)  # warm-up (the materials)
+                calls[rev] = (lambda data=data, spec=spec: data.render_samples(spec, range(args.samples),
+                                                                                compile=args.compile))
+                continue
             if args.parallax:
                 scene = tr.Scene(material=tr.Material.preset("bricks"), grid=args.grid, displace=False,
                                  parallax=tr.Parallax(mode=args.parallax, layers=32))
@@ -84,14 +95,18 @@ def main():
             calls[f"{rev}{'' if kw.get('outputs') is None else ' (image only)'}"] = \
                 (lambda tr=tr, scene=scene, cams=cams, kw=kw: tr.render(scene, cams, **kw))
         times = interleaved(calls, args.rounds)
-        what = f"flat bricks ({args.parallax} parallax" if args.parallax else "default scene (stones"
-        print(f"{what}, grid {args.grid}), {args.views} views at {args.size}x{args.size}, "
-              f"{args.threads} thread(s), {'compiled' if args.compile else 'eager'}, median of {args.rounds}")
+        mode = f"{args.threads} thread(s), {'compiled' if args.compile else 'eager'}, median of {args.rounds}"
+        if args.samples:
+            print(f"render_samples of the built-in spec's samples 0..{args.samples - 1}, {mode}")
+        else:
+            what = f"flat bricks ({args.parallax} parallax" if args.parallax else "default scene (stones"
+            print(f"{what}, grid {args.grid}), {args.views} views at {args.size}x{args.size}, {mode}")
+        per, unit = (args.samples, "sample") if args.samples else (args.views, "view")
         first = None
         for k, v in times.items():
-            ms = statistics.median(v) * 1000 / args.views
+            ms = statistics.median(v) * 1000 / per
             first = first or ms
-            print(f"  {k:28s} {ms:8.2f} ms/view   x{ms / first:.3f}")
+            print(f"  {k:28s} {ms:8.2f} ms/{unit}   x{ms / first:.3f}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
