@@ -5,6 +5,7 @@
     python benchmarks/compare_commits.py HEAD~1 . --image-only --rounds 15
     python benchmarks/compare_commits.py HEAD~1 . --parallax occlusion --compile     # flat bricks, 32 layers
     python benchmarks/compare_commits.py 9d4bd30 . --samples 8      # render_samples of the built-in spec
+    python benchmarks/compare_commits.py c9c8897 . --samples 8 --parallax occlusion   # its parallax mode
 
 On a shared machine two runs of the benchmark suite minutes apart can differ by 10-30%; timing
 each commit's render in turn, round after round, in the same process exposes them all to the
@@ -51,7 +52,8 @@ def main():
     ap.add_argument("--rounds", type=int, default=11)
     ap.add_argument("--image-only", action="store_true", help="render(..., outputs=()) where a commit has it")
     ap.add_argument("--parallax", default=None, help="a parallax mode, 32 layers, on the flat bricks preset "
-                    "(the parallax benchmarks' scene) instead of the default scene")
+                    "(the parallax benchmarks' scene) instead of the default scene; with --samples, the "
+                    "built-in spec with this parallax mode (its layers)")
     ap.add_argument("--samples", type=int, default=None, metavar="N",
                     help="instead of a render: render_samples of the built-in spec's samples 0..N-1 (the dataset "
                          "path; ms per sample)")
@@ -71,7 +73,8 @@ def main():
                 tr.tune_allocator()
             if args.samples:
                 data = importlib.import_module(f"{tr.__name__}.data")
-                spec = data.default_spec()
+                spec = data.default_spec() if not args.parallax else \
+                    data.spec_from_dict({"parallax": {"mode": args.parallax}})
                 data.render_samples(spec, range(args.samples), compile=args.compile)  # warm-up (the materials)
                 calls[rev] = (lambda data=data, spec=spec: data.render_samples(spec, range(args.samples),
                                                                                 compile=args.compile))
@@ -97,7 +100,8 @@ def main():
         times = interleaved(calls, args.rounds)
         mode = f"{args.threads} thread(s), {'compiled' if args.compile else 'eager'}, median of {args.rounds}"
         if args.samples:
-            print(f"render_samples of the built-in spec's samples 0..{args.samples - 1}, {mode}")
+            how = f" with {args.parallax} parallax" if args.parallax else ""
+            print(f"render_samples of the built-in spec's samples 0..{args.samples - 1}{how}, {mode}")
         else:
             what = f"flat bricks ({args.parallax} parallax" if args.parallax else "default scene (stones"
             print(f"{what}, grid {args.grid}), {args.views} views at {args.size}x{args.size}, {mode}")

@@ -91,6 +91,30 @@ def test_compiled_samples_are_the_eager_ones_and_generate_takes_compile(tmp_path
     assert r["rendered"] == 3 and r["manifest"] is not None
 
 
+def test_compiled_marches_take_each_view_s_height_scale():
+    """render(..., view_height_scales=...) compiled, with parallax and shadows (each ray's scale,
+    tolerance and 1 / scale go to the compiled samples as tensors, subset with the working set):
+    the eager render's pixels and values to rounding, and new scales compile nothing again (after
+    two renders: the first may meet a working set of one ray, a size Dynamo specialises on)."""
+    from torch._dynamo.utils import counters
+
+    from texrelief import Light
+    cams = Cameras.orbit(3, elevation=35.0, distance=2.8, width=48, height=40)
+    marched = Scene(material=Material.preset("stones", size=64), grid=12, parallax=Parallax(mode="occlusion", layers=8),
+                    shadows=Shadows(enabled=True, softness=0.0), lights=(Light(position=(2.0, 0.5, 0.8)),))
+    frames = None
+    for n, scales in enumerate(([0.1, 0.3, 0.0], [0.25, 0.05, 0.4], [0.15, 0.2, 0.33], [0.0, 0.12, 0.21])):
+        comp = render(marched, cams, compile=True, view_height_scales=scales)
+        eager = render(marched, cams, view_height_scales=scales)
+        assert torch.equal(comp.mask, eager.mask)
+        for f in ("rgb", "normal", "uv"):
+            assert torch.allclose(getattr(comp, f), getattr(eager, f), atol=1e-4), f
+        assert not torch.equal(eager.uv[0], eager.uv[1])
+        if n >= 2:
+            assert counters["frames"]["ok"] == frames, "compiled again for new height scales"
+        frames = counters["frames"]["ok"]
+
+
 def _assert_no_float_inputs_built_per_call():
     """Dynamo makes each Python float a compiled function reads from a global, a default argument
     or an argument a tensor input, built again at every call (``torch._as_tensor_fullprec`` in the

@@ -129,17 +129,19 @@ def test_samples_sharing_a_scene_render_in_one_call_by_default(monkeypatch):
     render_samples(shared, range(5), batch_size=2)
     assert calls == [(5, 2)]
     calls.clear()
-    # a height scale drawn per sample, which parallax reads (per view it is for displaced grids only)
-    apart = tiny(materials=[{"preset": "bricks", "size": 16}], height_scale=[0.1, 0.3], parallax={"mode": "offset"})
-    render_samples(apart, range(3))
-    assert [n for n, _ in calls] == [1, 1, 1]
+    # a height scale drawn per sample, which parallax reads: the marches take each view's
+    per_view = tiny(materials=[{"preset": "bricks", "size": 16}], height_scale=[0.1, 0.3], parallax={"mode": "offset"})
+    render_samples(per_view, range(3))
+    assert [n for n, _ in calls] == [3]
 
 
-def test_samples_of_their_own_light_and_height_render_together_by_material_in_request_order(monkeypatch):
+@pytest.mark.parametrize("parallax", [None, {"mode": "occlusion", "layers": 8}], ids=["displaced", "occlusion"])
+def test_samples_of_their_own_light_and_height_render_together_by_material_in_request_order(monkeypatch, parallax):
     """Samples that differ only in their light and height scale (both drawn per sample by default)
     render in one call, each view with its own (view_lights, view_height_scales), grouped by
     material wherever they are in the request; the list keeps the request's order, and each
-    sample is the one rendered alone, bit for bit (a height scale of 0 among them too)."""
+    sample is the one rendered alone, bit for bit (a height scale of 0 among them too), displaced
+    or with parallax (flat, the marches reading each view's scale)."""
     import texrelief.data as D
     calls = []
     real = D.render
@@ -147,7 +149,8 @@ def test_samples_of_their_own_light_and_height_render_together_by_material_in_re
     def spy(scene, cams, **kw):
         calls.append((scene.material.name, len(cams), len(kw["view_lights"]), len(kw["view_height_scales"])))
         return real(scene, cams, **kw)
-    s = tiny(height_scale=[0.0, 0.4])  # two materials; lights and height scales drawn per sample
+    s = tiny(height_scale=[0.0, 0.4], **({"parallax": parallax} if parallax else {}))  # two materials; lights
+    # and height scales drawn per sample
     order = [7, 2, 5, 0, 3, 6, 1, 4]
     with monkeypatch.context() as m:
         m.setattr(D, "render", spy)

@@ -693,11 +693,39 @@ def test_view_height_scales_displace_each_view_as_a_scene_of_its_scale_does(norm
     assert per_view - one == 3 * 15 * 15 * 4 * (4 if normal == "geometry" else 1)
 
 
-def test_view_height_scales_are_checked_and_kept_to_displaced_grids():
+@pytest.mark.parametrize("kind", ["offset", "offset_limited", "steep", "occlusion", "relief", "adaptive",
+                                  "shadows", "soft_relief_shadows"])
+def test_view_height_scales_march_each_view_as_a_scene_of_its_scale_does(kind):
+    """view_height_scales with parallax and self-shadowing: each view's parallax march and shadow
+    march read its own scale (a 0 among them; the marches' working sets shrink as rays finish, and
+    each ray's scale with them), and each view is its render with that scale as
+    scene.height_scale, bit for bit, in chunks."""
+    from dataclasses import replace
+
+    from texrelief.scene import Light, Shadows
+    # (low lights, whose shadow rays finish at different samples: the march's working set shrinks)
+    kw = {"adaptive": {"parallax": Parallax(mode="occlusion", layers=16, min_layers=4)},
+          "shadows": {"shadows": Shadows(enabled=True, layers=16, softness=0.0),
+                      "lights": (Light(position=(2.0, 0.5, 0.8)),)},
+          "soft_relief_shadows": {"parallax": Parallax(mode="relief", layers=16),
+                                  "lights": (Light(position=(0.8, 0.5, 0.0)),),
+                                  "shadows": Shadows(enabled=True, layers=16, softness=0.5)}
+          }.get(kind, {"parallax": Parallax(mode=kind, layers=16)})
+    scene = Scene(material=Material.preset("stones", size=32), grid=10, **kw)
+    cams = Cameras.orbit(4, elevation=30, distance=2.6, width=40, height=32)
+    scales = [0.1, 0.35, 0.0, 0.2]
+    got = render(scene, cams, view_height_scales=scales, batch_size=3)
+    for i, s in enumerate(scales):
+        alone = render(replace(scene, height_scale=s), cams[i:i + 1])
+        for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
+            assert torch.equal(getattr(got, f)[i], getattr(alone, f)[0]), (i, f)
+    assert not torch.equal(got.uv[0], got.uv[1]) if "parallax" in kw else not torch.equal(got.rgb[0], got.rgb[1])
+
+
+def test_view_height_scales_are_checked_and_kept_to_unstreamed_grids():
     from dataclasses import replace
 
     from texrelief import TexreliefError
-    from texrelief.scene import Shadows
     scene = Scene(material=Material.preset("bricks", size=16), grid=4)
     cams = Cameras.orbit(2, width=8, height=6)
     for scales, msg in (([0.1], "view_height_scales must hold the height scale of each of the 2 views, got 1"),
@@ -706,9 +734,7 @@ def test_view_height_scales_are_checked_and_kept_to_displaced_grids():
                         ([float("nan"), 0.1], r"view_height_scales\[0\]")):
         with pytest.raises(TexreliefError, match=msg):
             render(scene, cams, view_height_scales=scales)
-    for other, why in ((replace(scene, displace=False, parallax=Parallax(mode="offset")), "this scene has parallax"),
-                       (replace(scene, shadows=Shadows(enabled=True)), "this scene has shadows"),
-                       (replace(scene, grid=4095), "this scene has a streamed grid")):  # (2 x 4096^2 heights)
-        with pytest.raises(TexreliefError, match=why):
-            render(other, cams, view_height_scales=[0.1, 0.2])
+    with pytest.raises(TexreliefError, match=r"this scene's 2 displaced grids of 4095 x 4095 would be 33554432 "
+                                             r"\(a streamed grid\)"):  # (2 x 4096^2 heights)
+        render(replace(scene, grid=4095), cams, view_height_scales=[0.1, 0.2])
     assert torch.equal(render(scene, cams, view_height_scales=torch.tensor([0.2, 0.2])).rgb, render(scene, cams).rgb)

@@ -92,10 +92,10 @@ class SampleParams:
     def batch_key(self, heights_per_view: bool = True) -> tuple:
         """Samples with equal keys share a :class:`Scene` but for their light and height scale, and
         render in one call (each view with its own, ``render``'s ``view_lights`` and
-        ``view_height_scales``). A height scale of its own splits a sample off where parallax
-        reads it or ``heights_per_view`` is False (a streamed grid), and a scale of 0 (flat
-        geometry) goes with the others of 0."""
-        own = self.height_scale if self.parallax != "none" or not heights_per_view else self.height_scale == 0
+        ``view_height_scales``). A height scale of its own splits a sample off where its grid is
+        displaced and ``heights_per_view`` is False (a streamed grid: no lattice a view; with
+        parallax the grid is flat), and a scale of 0 (flat geometry) goes with the others of 0."""
+        own = self.height_scale if self.parallax == "none" and not heights_per_view else self.height_scale == 0
         return (self.material, self.normal, self.parallax, self.width, self.height, own)
 
 
@@ -166,7 +166,7 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
     The samples that share a scene but for their light and height scale (material, modes and size:
     :meth:`SampleParams.batch_key`), wherever they are in ``indices``, are rendered in one
     :func:`render` call, each view with its own light and height scale (``view_lights``,
-    ``view_height_scales``; with parallax, samples of one height scale only), ``batch_size``
+    ``view_height_scales``), ``batch_size``
     views at a time (default: render's own chunks, as many views as fit its memory budget; on the
     CPU 16 samples of one scene rendered together take ~0.8x the time of 16 one at a time on one
     thread, ~0.6x on two); the list is in the order of ``indices``. Each sample is the one
@@ -180,15 +180,17 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
     """
     device = torch.device(device or "cpu")
     params = [draw(spec, i) for i in indices]
-    # displaced lattices of one height scale a view: at most LAZY_VERTICES heights a call
+    # displaced lattices of one height scale a view: at most LAZY_VERTICES heights a call (parallax
+    # renders the flat grid, its scales go to the marches: any number a call)
     per_call = LAZY_VERTICES // (spec.grid + 1) ** 2
     groups: dict = {}  # batch key -> positions in params, in order
     for k, p in enumerate(params):
         groups.setdefault(p.batch_key(per_call >= 1), []).append(k)
     out = [None] * len(params)
     for at_all in groups.values():
-        heights = params[at_all[0]].parallax == "none" and per_call >= 1  # (no parallax: the scales go per view)
-        step = per_call if heights else len(at_all)
+        flat = params[at_all[0]].parallax != "none"  # (parallax: displace is off, no lattice a view)
+        heights = flat or per_call >= 1  # (else a call a height scale: the key holds it)
+        step = len(at_all) if flat or not heights else per_call
         for c0 in range(0, len(at_all), step):
             at = at_all[c0:c0 + step]
             group = [params[k] for k in at]

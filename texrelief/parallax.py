@@ -1,10 +1,12 @@
 """Parallax mapping on the flat surface (SCENE.md, "Parallax mapping").
 
 All functions take ``uv (..., 2)``, the tangent-space view vector
-``v_t (..., 3)`` (unit, from the point to the eye) and ``height``, a callable
+``v_t (..., 3)`` (unit, from the point to the eye), ``height``, a callable
 that fetches the height map at ``uv (..., 2)`` -> ``(..., 1)`` (bilinear,
-repeat: a :class:`~texrelief.sampling.PointSampler`), and return the shifted
-``uv' (..., 2)``. The relief rises above
+repeat: a :class:`~texrelief.sampling.PointSampler`) and ``scale``, the world
+height of ``h = 1``: a number, or a tensor ``(..., 1)`` of each ray's (views
+of their own height scale in one call, :func:`texrelief.render.render`'s
+``view_height_scales``); they return the shifted ``uv' (..., 2)``. The relief rises above
 the base plane: a relief of world height ``H`` seen along the ray meets the
 base shifted by ``H * v_t.xy / v_t.z`` world units, ``/ 2`` in uv.
 """
@@ -51,14 +53,14 @@ def _per_height(v_t: torch.Tensor) -> torch.Tensor:
     return v_t[..., :2] / (2 * vz)
 
 
-def offset(uv, v_t, height: HeightFetch, scale: float, divide: bool = True) -> torch.Tensor:
+def offset(uv, v_t, height: HeightFetch, scale, divide: bool = True) -> torch.Tensor:
     """Report eq. 7: ``uv + s h(uv) v_t.xy / (2 v_t.z)``; ``divide=False`` drops the ``/ v_t.z``."""
     h = height(uv)  # (..., 1)
     d = _per_height(v_t) if divide else v_t[..., :2] / 2
     return uv + scale * h * d
 
 
-def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str = "none",
+def march(uv, v_t, height: HeightFetch, scale, layers: int, refine: str = "none",
           min_layers: int | None = None) -> torch.Tensor:
     """Steep (``refine='none'``), occlusion (``'linear'``) and relief (``'bisect'``) parallax.
 
@@ -82,7 +84,10 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     n_px = None
     if per_pixel:  # (..., 1) layer count of each pixel, as a float (exact small integers)
         n_px = torch.round(n + (int(min_layers) - n) * v_t[..., 2:3].detach().abs().clamp(max=1))
+    # (_HIT_ULPS eps is a power of two: the tolerance of a scale rounded to the dtype is the same
+    # whether the product is taken in float64 (a number) or in the dtype (a tensor of each ray's))
     tol = _HIT_ULPS * torch.finfo(uv.dtype).eps * (scale.detach() if isinstance(scale, torch.Tensor) else scale)
+    per_ray = isinstance(scale, torch.Tensor) and scale.dim() > 0  # each ray's scale (and tolerance)
     # The rays still marching: finished ones are dropped from the working set now and then
     # ("compaction"; exact, a hit's records are final), so the work follows the rays left, as
     # the per-pixel loop of a shader does. Only for samplers that can be subset, without autograd.
@@ -100,14 +105,15 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
     ahead = hasattr(height, "at_grid")
     grid = None  # the coordinates of sample k, when the previous call computed them
 
-    def ray_height(k, w_n):
+    def ray_height(k, w_n, w_scale):
         if per_pixel:
-            return scale * (1.0 - k / w_n).clamp(min=0)
+            return w_scale * (1.0 - k / w_n).clamp(min=0)
         # a 0-d tensor: torch.compile would specialise on a Python float, once per layer
-        return torch.full((), 1.0 - k / n, dtype=uv.dtype, device=uv.device) * scale
+        return torch.full((), 1.0 - k / n, dtype=uv.dtype, device=uv.device) * w_scale
 
-    r_scale, r_tol = _compile.graph_scalars((scale, tol), uv.dtype, uv.device)  # (the hit test's, every layer)
-    hk = ray_height(0, w_n)
+    # (the hit test's, every layer; each ray's, subset with the working set)
+    r_scale, r_tol = _compile.graph_scalars((scale, tol), uv.dtype, uv.device)
+    hk = ray_height(0, w_n, r_scale)
     for k in range(n + 1):
         if grid is not None:
             surf = w_height.at_grid(w_uv, grid)
@@ -117,7 +123,7 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
         force = (k >= w_n).to(uv.dtype) if per_pixel else None
         # the next sample's coordinates too, unless the working set may shrink before it
         shrinks = compact and k % COMPACT_EVERY == COMPACT_EVERY - 1
-        hk_next = ray_height(k + 1, w_n) if k < n else None
+        hk_next = ray_height(k + 1, w_n, r_scale) if k < n else None
         nxt = (w_uv, w_d, hk_next, w_height.pm.h, w_height.pm.w) if ahead and k < n and not shrinks else None
         gap, new, found, w_h, w_gp, w_gh, grid = _record_hit(hk, surf, r_scale, r_tol, k == n, force, found, w_h,
                                                              gap_prev, w_gp, w_gh, nxt)
@@ -141,12 +147,17 @@ def march(uv, v_t, height: HeightFetch, scale: float, layers: int, refine: str =
             w_uv, w_d, gap_prev, w_h, w_gp, w_gh, found = (
                 take_rows(t, keep) for t in (w_uv, w_d, gap_prev, w_h, w_gp, w_gh, found))
             w_n = None if w_n is None else w_n.index_select(0, keep)
+            if per_ray:
+                r_scale, r_tol = take_rows(r_scale, keep), take_rows(r_tol, keep)
             w_height = height.subset(idx)
-            hk = ray_height(k + 1, w_n)
+            hk = ray_height(k + 1, w_n, r_scale)
     h_hit, gap_at_prev, gap_at_hit = write_back(idx, records, (w_h, w_gp, w_gh))
     if refine == "none":
         return uv + h_hit * d
-    step = scale / n_px if per_pixel else scale / n
+    # the layer's height in the dtype, as a shader's float uniform divides it (a number was divided in
+    # float64 and then rounded, up to an ulp away; a tensor of each ray's scale divides in the dtype)
+    s_t = scale if isinstance(scale, torch.Tensor) else torch.tensor(scale, dtype=uv.dtype, device=uv.device)
+    step = s_t / n_px if per_pixel else s_t / n
     h_above = h_hit + step
     if refine == "linear":
         denom = gap_at_prev - gap_at_hit
@@ -235,7 +246,7 @@ def _implicit_gradient(hstar, lo, hi, uv, d, height, scale):
     return h0 + (g - g.detach())
 
 
-def parallax_uv(mode: str, uv, v_t, height: HeightFetch, scale: float, layers: int = 32,
+def parallax_uv(mode: str, uv, v_t, height: HeightFetch, scale, layers: int = 32,
                 min_layers: int | None = None) -> torch.Tensor:
     """Dispatch on the SCENE.md ``parallax.mode`` (``min_layers``: see :func:`march`)."""
     if mode == "none":

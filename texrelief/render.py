@@ -219,6 +219,9 @@ class _Prepared:
         mat = scene.material.to(device=device, dtype=dtype)  # (the material itself where it is there already)
         self.flip_green = mat.flip_green
         self.view_lights = view_lights  # (render's: None, or one (kind, vector (B, 3), color (B, 3)) a light)
+        # (render's view_height_scales: None, or the B scales (B, 1), for the parallax and shadow marches)
+        self.view_scales = None if height_scales is None else torch.tensor(height_scales, dtype=dtype,
+                                                                             device=device)[:, None]
         # the padded maps and the heightfield are kept by the material for its next render (see
         # Material._cached): a render of one view of the default scene is ~10% faster for it
         self.height = mat._cached(("height",), ("height",), lambda: prepare(mat.height))
@@ -260,8 +263,7 @@ class _Prepared:
         if height_scales is not None and displaced:
             # one lattice a view: the unit heights (scale 1: rows * 1.0, exact) times each view's scale,
             # the same product as each view's own render computes (rows * its scale)
-            s = torch.tensor(height_scales, dtype=dtype, device=device)
-            self.hf = Heightfield(scene.grid, kept(1.0, False)[0].y * s[:, None, None])
+            self.hf = Heightfield(scene.grid, kept(1.0, False)[0].y * self.view_scales[:, :, None])
             self.vnormals = vertex_normals(self.hf) if geometry else None
         else:
             self.hf, self.vnormals = kept(scene.height_scale, geometry)
@@ -313,9 +315,9 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
             each with its own light, for one).
         view_height_scales: the height scale of each view, in place of ``scene.height_scale``: B
             numbers >= 0, each view then rendered as with its own as the scene's, bit for bit
-            (a view of 0 among others: to float rounding with ``normal: geometry``). For displaced
-            grids: not with parallax or self-shadowing, nor where the B lattices would be more than
-            :data:`~texrelief.grid.LAZY_VERTICES` heights (a streamed grid).
+            (a view of 0 among others: to float rounding with ``normal: geometry``): its displaced
+            grid, its parallax and its self-shadowing. Not for displaced grids whose B lattices
+            would be more than :data:`~texrelief.grid.LAZY_VERTICES` heights (a streamed grid).
 
     Returns:
         A :class:`RenderResult` on the scene's device and dtype.
@@ -351,7 +353,7 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     fields = _outputs(outputs)
     lights = None if view_lights is None else _view_lights(view_lights, b, device, dtype)
     scales = None if view_height_scales is None else _view_height_scales(view_height_scales, scene, b)
-    lattices = None if scales is None else b
+    lattices = b if scales is not None and scene.displaced else None  # (one displaced grid a view)
     batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields, compile=compile, lattices=lattices)
     if max_memory is None:  # no budget: still within what the device has, split or refused before any work
         free = available_memory(device)
@@ -446,12 +448,11 @@ def _view_height_scales(scales, scene: Scene, b: int) -> list:
     _check_per_view(scales, b, "view_height_scales", "the height scale")
     out = [check_range(x, f"view_height_scales[{i}]", 0, MAX_MAGNITUDE) for i, x in enumerate(
         scales.tolist() if isinstance(scales, torch.Tensor) else scales)]
-    why = ("parallax" if scene.parallax.mode != "none" else "shadows" if scene.shadows.enabled
-           else "a streamed grid" if (scene.grid + 1) ** 2 * b > LAZY_VERTICES else None)
-    if why is not None:
-        raise TexreliefError(f"render(): view_height_scales is for displaced grids without parallax or shadows, "
-                             f"and of at most {LAZY_VERTICES} lattice heights in all; this scene has {why}: "
-                             "render each height scale in a call of its own")
+    if scene.displaced and (scene.grid + 1) ** 2 * b > LAZY_VERTICES:
+        raise TexreliefError(f"render(): view_height_scales displaces a grid a view, of at most {LAZY_VERTICES} "
+                             f"lattice heights in all; this scene's {b} displaced grids of {scene.grid} x "
+                             f"{scene.grid} would be {(scene.grid + 1) ** 2 * b} (a streamed grid): render each "
+                             "height scale in a call of its own, or fewer views a call")
     return [float(x) for x in out]
 
 
@@ -618,9 +619,13 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     mode = scene.parallax.mode
     keep = None
     height = PointSampler(_take(prep.height, sl), surf.counts)
+    # the height scale: the scene's, or each pixel's view's (N, 1) (the same float each view's own render uses)
+    # (strides (1, 1): as the march's subsets of it, so that compiled samples see one layout)
+    scale = scene.height_scale if prep.view_scales is None else \
+        per_pixel(prep.view_scales[sl], surf.counts).reshape(-1).unsqueeze(1)
     if mode != "none":
         v_t = tangent_view(eye, surf.position)
-        uv = parallax_uv(mode, uv, v_t, height, scale=scene.height_scale, layers=scene.parallax.layers,
+        uv = parallax_uv(mode, uv, v_t, height, scale=scale, layers=scene.parallax.layers,
                          min_layers=scene.parallax.min_layers)
         if scene.parallax.discard:
             keep = inside_unit_square(uv)
@@ -652,8 +657,9 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
                   for k, v, c in lights]
     vis = None
     if scene.shadows.enabled:  # the relief's shadow on itself, one visibility per light
-        h_at = scene.height_scale * height(uv)[:, 0]
-        vis = [shadow_factor(uv, h_at, tangent_light(k, v, surf.position), height, scene.height_scale,
+        s = scale if prep.view_scales is None else scale[:, 0]
+        h_at = s * height(uv)[:, 0]
+        vis = [shadow_factor(uv, h_at, tangent_light(k, v, surf.position), height, s,
                              scene.shadows.layers, scene.shadows.softness)[:, None] for k, v, _ in lights]
     # compiled, the Phong constants go in as 0-d tensors: as Python floats, each new shininess compiled
     # the shading again (its image right since shading._power's fix, but ~2.5 s a value)

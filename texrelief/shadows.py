@@ -86,7 +86,7 @@ def tangent_light(kind: str, vector: torch.Tensor, position: torch.Tensor) -> to
 
 
 def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torch.Tensor, height_fetch: HeightFetch,
-                  scale: float, layers: int = 32, softness: float = 1.0) -> torch.Tensor:
+                  scale, layers: int = 32, softness: float = 1.0) -> torch.Tensor:
     """Visibility of the light from points on the relief, in [0, 1] (1 = lit).
 
     See the module docstring for the march and the soft-shadow formula.
@@ -102,7 +102,8 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
             (:func:`tangent_light`); normalised again here.
         height_fetch: fetches ``h`` at ``uv (N, 2)`` -> ``(N, 1)`` in [0, 1],
             bilinear with repeat (a :class:`~texrelief.sampling.PointSampler`).
-        scale: world height of ``h = 1`` (SCENE.md ``height_scale``).
+        scale: world height of ``h = 1`` (SCENE.md ``height_scale``): a number, or a tensor
+            ``(N,)`` of each point's (views of their own height scale in one call).
         layers: ray samples at grazing light (a quarter of them straight above).
         softness: 0 for hard shadows; otherwise the weighted penetration (in
             units of the relief height) that makes the shadow fully dark
@@ -135,6 +136,11 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
         return uv.new_zeros(0)
     lt = normalize3(light_t.to(dt))
     h0 = height_at_point.to(dt)
+    per_ray = isinstance(scale, torch.Tensor) and scale.dim() > 0
+    if per_ray:
+        if scale.shape != (n,):
+            raise TexreliefError(f"shadow_factor(): expected scale a number or ({n},), got {tuple(scale.shape)}")
+        scale = scale.to(dt)
     lz = lt[:, 2]
     above = lz > 0
     lz_safe = torch.where(above, lz, torch.ones_like(lz))
@@ -144,8 +150,14 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
     nf = count.to(dt)
     step_uv = lt[:, :2] * (t_top / (2 * nf))[:, None]                     # uv step per sample
     step_h = t_top * lz / nf                                              # ray height step per sample
+    # (_UNDER_ULPS eps is a power of two: the same tolerance of a number and of a tensor of it)
     tol = _UNDER_ULPS * torch.finfo(dt).eps * scale
-    inv_scale = 1.0 / scale if float(scale) > 0 else 0.0
+    if per_ray:
+        inv_scale = torch.where(scale > 0, scale.reciprocal(), torch.zeros_like(scale))
+    elif isinstance(scale, torch.Tensor):
+        inv_scale = 1.0 / scale if float(scale) > 0 else 0.0
+    else:  # 1 / scale in the dtype, as a tensor of each point's scale (and a shader's float) computes it
+        inv_scale = float(torch.tensor(float(scale), dtype=dt).reciprocal()) if float(scale) > 0 else 0.0
     hard = float(softness) < torch.finfo(dt).tiny  # 0, or so small that it is 0 in dt (worst / 0 gave NaN)
     kmax = int(count[above].max()) if bool(above.any()) else 0
     # The rays still marching: those whose result is final (past their last sample, past the far
@@ -179,6 +191,8 @@ def shadow_factor(uv: torch.Tensor, height_at_point: torch.Tensor, light_t: torc
             break
         idx = left if idx is None else idx.index_select(0, left)
         w = [take_rows(x, left) for x in w]
+        if per_ray:  # (each ray's scale, tolerance and 1 / scale, subset with the working set)
+            consts = tuple(take_rows(x, left) for x in consts)
         fetch = height_fetch.subset(idx)
         at_offset = getattr(fetch, "at_offset", None)
     if w is not None:
