@@ -248,6 +248,83 @@ def test_encode_decode_round_trip_and_same_bytes():
     assert len(stored["npz"]) > len(raw["npz"]) and torch.equal(decode_sample(stored)["depth"], smp["depth"])
 
 
+def _npy_members(seed=0):
+    import io
+
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    arrays = {"mask.npy": rng.random((13, 17)) > 0.5, "depth.npy": rng.random((13, 17)).astype(np.float32),
+              "normal.npy": rng.standard_normal((13, 17, 3)).astype(np.float32), "K.npy": np.eye(3, dtype=np.float32),
+              "empty.npy": np.zeros((0, 4), np.float32)}
+    members = []
+    for name, a in arrays.items():
+        b = io.BytesIO()
+        np.lib.format.write_array(b, a, allow_pickle=False)
+        members.append((name, b.getvalue()))
+    return arrays, members
+
+
+def test_npz_members_are_laid_out_as_zipfile_writes_them_and_load_back():
+    """texrelief._npz lays out the samples' zip itself (zipfile cannot take data deflated elsewhere):
+    deflated by the standard library's zlib or stored, its bytes are zipfile's (writestr of a
+    ZipInfo of that name and date), and deflated by ISA-L it is a zip that zipfile checks (CRCs)
+    and np.load reads back; past zip's 32-bit sizes it is zipfile's own (zip64) file."""
+    import io
+    import zipfile
+    import zlib
+
+    import numpy as np
+
+    from texrelief import _npz
+    arrays, members = _npy_members()
+    date = (1980, 1, 1, 0, 0, 0)
+    for compress in (False, True):
+        ref = io.BytesIO()
+        with zipfile.ZipFile(ref, "w") as z:
+            for name, data in members:
+                z.writestr(zipfile.ZipInfo(name, date), data, compress_type=zipfile.ZIP_DEFLATED if compress
+                           else zipfile.ZIP_STORED, compresslevel=1 if compress else None)
+        if zipfile.ZipInfo(members[0][0]).create_system == 3:  # (zipfile on Windows writes 0)
+            assert _npz.npz_bytes(members, compress, date, deflate=zlib) == ref.getvalue(), compress
+        got = _npz.npz_bytes(members, compress, date)  # (ISA-L where deflated)
+        with zipfile.ZipFile(io.BytesIO(got)) as z:
+            assert z.testzip() is None
+            assert [(i.filename, i.compress_type, i.date_time, i.file_size) for i in z.infolist()] == \
+                [(n, 8 if compress else 0, date, len(d)) for n, d in members]
+        loaded = np.load(io.BytesIO(got))
+        for name, a in arrays.items():
+            b = loaded[name[:-4]]
+            assert b.dtype == a.dtype and b.shape == a.shape and np.array_equal(b, a), name
+    deflated, stored = (len(_npz.npz_bytes(members, c)) for c in (True, False))
+    assert deflated < 0.9 * stored
+    old = _npz._LIMIT
+    try:  # (a limit of 100 bytes: the members need zip64 records, left to zipfile)
+        _npz._LIMIT = 100
+        big = _npz.npz_bytes(members, True, date)
+    finally:
+        _npz._LIMIT = old
+    assert big == _npz._by_zipfile(members, True, date) and np.array_equal(np.load(io.BytesIO(big))["depth"],
+                                                                          arrays["depth.npy"])
+
+
+def test_a_deflated_npz_without_isal_names_the_package_and_the_extra(monkeypatch):
+    import builtins
+
+    from texrelief import TexreliefError
+    from texrelief._npz import npz_bytes
+    real = builtins.__import__
+
+    def no_isal(name, *a, **kw):
+        if name == "isal" or name.startswith("isal."):
+            raise ImportError(name)
+        return real(name, *a, **kw)
+    monkeypatch.setattr(builtins, "__import__", no_isal)
+    members = _npy_members()[1]
+    with pytest.raises(TexreliefError, match=r"isal package .*pip install 'texrelief\[data\]'.*--uncompressed"):
+        npz_bytes(members, True)
+    assert npz_bytes(members, False)  # (stored: no isal needed)
+
+
 def test_datasets_check_their_arguments_when_built_and_indices_are_integers():
     import numpy as np
     from texrelief import TexreliefError

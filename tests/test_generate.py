@@ -211,6 +211,31 @@ def test_bad_spec_and_other_dataset_exit_2(tmp_path, capsys):
     assert main(["generate", str(good), "--out", str(out), "--count", "1", "--shard-size", "1", "--quiet"]) == 2
 
 
+@pytest.mark.parametrize("missing", ["isal", "webdataset"])
+def test_a_missing_data_package_exits_2_naming_it_before_anything_is_written(tmp_path, monkeypatch, capsys, missing):
+    """Without the data extra's isal (deflate) or webdataset (shards) generate says which package
+    and extra, exit 2, before it makes the folder; --uncompressed needs no isal."""
+    import builtins
+    real = builtins.__import__
+
+    def without(name, *a, **kw):
+        if name == missing or name.startswith(missing + "."):
+            raise ImportError(name)
+        return real(name, *a, **kw)
+    out = tmp_path / "ds"
+    with monkeypatch.context() as m:
+        m.setattr(builtins, "__import__", without)
+        m.delitem(sys.modules, missing, raising=False)
+        assert main(["generate", str(spec_file(tmp_path)), "--out", str(out), "--count", "2", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert f"{missing} package" in err and "pip install 'texrelief[data]'" in err and not out.exists(), err
+        if missing == "isal":
+            assert main(["generate", str(spec_file(tmp_path)), "--out", str(out), "--count", "2", "--quiet",
+                         "--uncompressed"]) == 0
+    if missing == "isal":
+        check_manifest(out, 2)
+
+
 def test_full_disk_is_a_clear_error_and_keeps_complete_shards(tmp_path, monkeypatch, capsys):
     real = tdata.encode_sample
     calls = []

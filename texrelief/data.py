@@ -28,7 +28,6 @@ import io
 import json
 import math
 import operator
-import zipfile
 from dataclasses import dataclass, replace
 from typing import Sequence
 
@@ -36,6 +35,7 @@ import numpy as np
 import torch
 
 from ._checks import TexreliefError, check_int, usable_device
+from ._npz import npz_bytes
 from .cameras import Cameras
 from .grid import LAZY_VERTICES
 from .materials import Material
@@ -369,7 +369,8 @@ _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed, so the same sample gives the same by
 def encode_sample(sample: dict, compress: bool = True) -> dict:
     """A sample -> WebDataset members ``{"__key__", "png", "npz", "json"}`` (bytes, the same every run).
 
-    ``png``: 8-bit RGB (SCENE.md rounding); ``npz``: :data:`NPZ_ARRAYS` (deflated when ``compress``);
+    ``png``: 8-bit RGB (SCENE.md rounding); ``npz``: :data:`NPZ_ARRAYS` (deflated by ISA-L when
+    ``compress``, the ``isal`` package of the ``data`` extra; stored otherwise);
     ``json``: ``sample["params"]``.
     """
     import cv2
@@ -379,18 +380,17 @@ def encode_sample(sample: dict, compress: bool = True) -> dict:
     ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
     if not ok:
         raise TexreliefError(f"sample {sample['key']}: PNG encoding failed")
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as z:
-        for name in NPZ_ARRAYS:
-            t = sample[name].detach().cpu()
-            a = (t.permute(1, 2, 0) if t.dim() == 3 else t).numpy()
-            npy = io.BytesIO()
-            np.lib.format.write_array(npy, np.ascontiguousarray(a), allow_pickle=False)
-            z.writestr(zipfile.ZipInfo(name + ".npy", _ZIP_DATE), npy.getvalue(),
-                       compress_type=zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED,
-                       compresslevel=1 if compress else None)
+    members = []
+    for name in NPZ_ARRAYS:
+        t = sample[name].detach().cpu()
+        a = (t.permute(1, 2, 0) if t.dim() == 3 else t).numpy()
+        npy = io.BytesIO()
+        np.lib.format.write_array(npy, np.ascontiguousarray(a), allow_pickle=False)
+        members.append((name + ".npy", npy.getbuffer()))
+    # deflated by ISA-L (~10x zlib's level 1, as small: see texrelief._npz), the zip laid out there
+    npz = npz_bytes(members, compress, _ZIP_DATE)
     js = json.dumps(sample["params"], sort_keys=True, separators=(",", ":")).encode()
-    return {"__key__": sample["key"], "png": png.tobytes(), "npz": buf.getvalue(), "json": js}
+    return {"__key__": sample["key"], "png": png.tobytes(), "npz": npz, "json": js}
 
 
 def decode_sample(raw: dict) -> dict:

@@ -48,6 +48,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 from ._checks import TexreliefError, check_int
+from ._npz import deflater
 from .data import NPZ_ARRAYS, encode_sample, load_material, render_samples
 from .output import make_out_folder
 from .spec import Spec, default_spec, load_spec, spec_to_dict
@@ -56,11 +57,13 @@ FORMAT = "texrelief-webdataset/1"
 MANIFEST = "manifest.json"
 #: samples rendered per render_samples call inside a shard
 RENDER_CHUNK = 8
-#: threads encoding the samples (PNG and deflate, which free the GIL) while the next chunk renders:
-#: a sample's deflated npz costs ~2.5x its rendering on one core, so one encoder held generate back
-#: (2-core AMD machine, 96 samples of the built-in spec: 20.3-21.5 samples/s with 2, 15.4-16.0 with
-#: 1, 20.0-20.4 with 3)
-ENCODE_THREADS = 2
+#: threads encoding the samples (PNG and deflate, which free the GIL) while the next chunk renders (torch
+#: takes every core but one). With zlib's deflate a sample's npz cost ~2.5x its rendering on one core
+#: and two encoders were best; ISA-L's (texrelief._npz) brought a sample's encoding to ~15 ms of a
+#: core, under its ~22 ms rendering, and one is: 2-core AMD machine, 96 samples of the built-in spec,
+#: 33.2-38.0 samples/s with 1, 33.4-36.6 with 2, 32.4-35.0 with 3 (--uncompressed 33.8-34.4 with 1,
+#: 28.8-30.2 with 2)
+ENCODE_THREADS = 1
 #: a temporary file untouched for this long belongs to a dead run (any host) and is removed
 STALE_TMP_S = 600
 #: test hook: ``TEXRELIEF_FAULT_AT=POINT:N`` ends the process (``os._exit(FAULT_EXIT)``, no clean-up, as a
@@ -158,7 +161,8 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
         shard_index, num_shards: this process is I of K.
         device: render device.
         batch_size: views per render call (see :func:`~texrelief.data.render_samples`).
-        compress: deflate the ``.npz`` members (about 2x smaller, slower).
+        compress: deflate the ``.npz`` members (~1.8x smaller; by ISA-L, the ``isal`` package of
+            the ``data`` extra: ~4 ms a 256x256 sample, against ~45 ms for zlib's fastest level).
         progress: show a tqdm bar (samples/s, time left) on stderr.
         log: callable for one-line messages (default: print to stderr).
         compile: render through ``torch.compile`` (``render(..., compile=True)``): the first shard
@@ -179,6 +183,7 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
                              f"{lay.world}, got {lay.rank}")
     for m in spec.materials:  # load (and check) every material once, before anything is written
         load_material(m, device)
+    _check_packages(compress)
     out = os.path.abspath(os.fspath(out))
     make_out_folder(out, out)  # (nothing written yet: a bad --out is exit 2, not a failure to resume from)
     run = run_id(spec, lay.shard_size, compress)
@@ -225,6 +230,17 @@ def generate(spec: Spec | None, out, count: int, shard_size: int = 100, shard_in
         log(f"texrelief generate: this process's shards are complete; {MANIFEST} is written by whichever "
             "process completes the last shard")
     return {"rendered": n_todo, "kept": kept, "shards": mine, "seconds": dt, "manifest": manifest}
+
+
+def _check_packages(compress: bool) -> None:
+    """The packages of the ``data`` extra that writing shards takes, before anything is written."""
+    try:
+        import webdataset  # noqa: F401
+    except ImportError:
+        raise TexreliefError("generate writes WebDataset shards: it needs the webdataset package "
+                             "(pip install 'texrelief[data]')") from None
+    if compress:
+        deflater()
 
 
 # ----------------------------------------------------------------------------- shard states
@@ -481,10 +497,11 @@ def add_cli(sub) -> None:
     p.add_argument("--batch", type=int, default=None, metavar="N",
                    help="views rendered at once when samples share a material, modes and size (default: "
                         "all of them, in render's memory-bounded chunks)")
-    p.add_argument("--uncompressed", action="store_true", help="store the .npz members without deflate (faster, "
-                                                               "about 2x larger)")
+    p.add_argument("--uncompressed", action="store_true", help="store the .npz members without deflate (~1.8x "
+                                                               "larger; deflate by ISA-L costs ~4 ms a 256x256 "
+                                                               "sample)")
     p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="CPU threads for torch (default: all cores but one, left to the two threads that encode "
+                   help="CPU threads for torch (default: all cores but one, left to the thread that encodes "
                         "the PNG and npz members; on many cores, several processes with --num-shards beat one with "
                         "many threads)")
     p.add_argument("--compile", action="store_true",
