@@ -694,7 +694,7 @@ def test_view_height_scales_displace_each_view_as_a_scene_of_its_scale_does(norm
 
 
 @pytest.mark.parametrize("kind", ["offset", "offset_limited", "steep", "occlusion", "relief", "adaptive",
-                                  "shadows", "soft_relief_shadows"])
+                                  "shadows", "soft_relief_shadows", "supersampled_trilinear"])
 def test_view_height_scales_march_each_view_as_a_scene_of_its_scale_does(kind):
     """view_height_scales with parallax and self-shadowing: each view's parallax march and shadow
     march read its own scale (a 0 among them; the marches' working sets shrink as rays finish, and
@@ -709,7 +709,11 @@ def test_view_height_scales_march_each_view_as_a_scene_of_its_scale_does(kind):
                       "lights": (Light(position=(2.0, 0.5, 0.8)),)},
           "soft_relief_shadows": {"parallax": Parallax(mode="relief", layers=16),
                                   "lights": (Light(position=(0.8, 0.5, 0.0)),),
-                                  "shadows": Shadows(enabled=True, layers=16, softness=0.5)}
+                                  "shadows": Shadows(enabled=True, layers=16, softness=0.5)},
+          # (4 samples a pixel: each view's sub-sample views with its scale; mip levels from uv derivatives)
+          "supersampled_trilinear": {"parallax": Parallax(mode="occlusion", layers=16), "samples": 4,
+                                     "filtering": "trilinear", "shadows": Shadows(enabled=True, layers=16),
+                                     "lights": (Light(position=(0.8, 0.5, 0.0)),)},
           }.get(kind, {"parallax": Parallax(mode=kind, layers=16)})
     scene = Scene(material=Material.preset("stones", size=32), grid=10, **kw)
     cams = Cameras.orbit(4, elevation=30, distance=2.6, width=40, height=32)
@@ -717,7 +721,7 @@ def test_view_height_scales_march_each_view_as_a_scene_of_its_scale_does(kind):
     got = render(scene, cams, view_height_scales=scales, batch_size=3)
     for i, s in enumerate(scales):
         alone = render(replace(scene, height_scale=s), cams[i:i + 1])
-        for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao"):
+        for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao", "coverage"):
             assert torch.equal(getattr(got, f)[i], getattr(alone, f)[0]), (i, f)
     assert not torch.equal(got.uv[0], got.uv[1]) if "parallax" in kw else not torch.equal(got.rgb[0], got.rgb[1])
 
