@@ -236,3 +236,37 @@ def test_march_compaction_changes_nothing(mode, min_layers, per_view_maps):
     assert subsets and subsets[-1] < n / 2  # the working set did shrink
     assert torch.equal(a, b)
     assert (a - uv).abs().max() > 1e-3  # the relief shifts uv
+
+
+@pytest.mark.parametrize("mode,min_layers", [("offset", None), ("steep", None), ("occlusion", None),
+                                             ("relief", None), ("occlusion", 4)])
+def test_a_scale_of_each_ray_marches_each_ray_as_its_own_scale_does(mode, min_layers):
+    """parallax_uv with a tensor (N, 1) of per-ray height scales (render's view_height_scales): each
+    ray's uv' is, bit for bit, the one of the same rays marched with that scale as a number (the
+    working set shrinking as rays hit, each ray's scale and tolerance with it)."""
+    from texrelief.parallax import parallax_uv
+    from texrelief.sampling import PointSampler, prepare
+    g = torch.Generator().manual_seed(5)
+    h = torch.nn.functional.interpolate(torch.rand(1, 1, 5, 5, generator=g), size=(24, 24), mode="bicubic",
+                                        align_corners=False).clamp(0, 1)
+    n = 1500
+    uv = torch.rand(n, 2, generator=g)
+    v = torch.randn(n, 3, generator=g)
+    v[:, 2] = v[:, 2].abs() + 0.05
+    v_t = v / v.norm(dim=1, keepdim=True)
+    values = (0.05, 0.2, 0.0, 0.37)
+    pick = torch.randint(0, len(values), (n,), generator=g)
+    scale = torch.tensor(values)[pick][:, None]
+    subsets = []
+
+    class Counting(PointSampler):
+        def subset(self, idx):
+            subsets.append(idx.numel())
+            return super().subset(idx)
+    got = parallax_uv(mode, uv, v_t, Counting(prepare(h)), scale, 24, min_layers)
+    assert subsets or mode == "offset"
+    for k, s in enumerate(values):
+        rows = (pick == k).nonzero()[:, 0]
+        alone = parallax_uv(mode, uv[rows], v_t[rows], PointSampler(prepare(h)), s, 24, min_layers)
+        assert torch.equal(got[rows], alone), s
+    assert not torch.equal(got, uv)

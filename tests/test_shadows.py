@@ -206,6 +206,39 @@ def test_dtype_and_device_follow_the_inputs(dtype, device):
     assert shadow_factor(uv[:0], uv[:0, 0], light_dir(0, 30, 0, dtype, device), fetcher(tex), SCALE).shape == (0,)
 
 
+@pytest.mark.parametrize("softness", [0.0, 0.7])
+def test_a_scale_of_each_point_shadows_each_point_as_its_own_scale_does(softness):
+    """shadow_factor with a tensor (N,) of per-point height scales (render's view_height_scales):
+    each point's visibility is, bit for bit, its visibility with that scale as a number (the
+    working set shrinking as rays finish, each ray's scale, tolerance and 1 / scale with it)."""
+    g = torch.Generator().manual_seed(2)
+    tex = torch.nn.functional.interpolate(torch.rand(1, 1, 6, 6, generator=g), size=(32, 32), mode="bicubic",
+                                          align_corners=False).clamp(0, 1)
+    n = 1200
+    uv = torch.rand(n, 2, generator=g)
+    values = (0.1, 0.3, 0.0, 0.22)
+    pick = torch.randint(0, len(values), (n,), generator=g)
+    scale = torch.tensor(values)[pick]
+    fetch = fetcher(tex)
+    h0 = scale * fetch(uv)[:, 0]
+    lt = torch.nn.functional.normalize(torch.cat([torch.randn(n, 2, generator=g), torch.rand(n, 1, generator=g)
+                                                  * 0.6 + 0.05], 1), dim=1)
+    subsets = []
+
+    class Counting(PointSampler):
+        def subset(self, idx):
+            subsets.append(idx.numel())
+            return super().subset(idx)
+    got = shadow_factor(uv, h0, lt, Counting(prepare(tex)), scale, layers=24, softness=softness)
+    assert subsets and 0 < float(got.mean()) < 1
+    for k, s in enumerate(values):
+        rows = (pick == k).nonzero()[:, 0]
+        alone = shadow_factor(uv[rows], h0[rows], lt[rows], fetcher(tex), s, layers=24, softness=softness)
+        assert torch.equal(got[rows], alone), s
+    with pytest.raises(TexreliefError, match=r"expected scale a number or \(1200,\), got \(1200, 1\)"):
+        shadow_factor(uv, h0, lt, fetch, scale[:, None])
+
+
 def test_errors():
     fetch = fetcher(torch.zeros(1, 1, 4, 4))
     uv, h0, lt = torch.zeros(3, 2), torch.zeros(3), light_dir(0, 45, 3, torch.float32)
