@@ -726,6 +726,100 @@ def test_view_height_scales_march_each_view_as_a_scene_of_its_scale_does(kind):
     assert not torch.equal(got.uv[0], got.uv[1]) if "parallax" in kw else not torch.equal(got.rgb[0], got.rgb[1])
 
 
+@pytest.fixture
+def two_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def _spy_chunk_threads(monkeypatch) -> list:
+    """The names of the threads that render render()'s chunks, call by call."""
+    import threading
+    mod = sys.modules["texrelief.render"]
+    real, names = mod._chunk_into, []
+
+    def spy(*a, **k):
+        worker = threading.current_thread().name.startswith("texrelief-render")
+        assert not worker or torch.get_num_threads() == 1  # (a chunk's thread runs one torch thread)
+        names.append(threading.current_thread().name)
+        return real(*a, **k)
+    monkeypatch.setattr(mod, "_chunk_into", spy)
+    return names
+
+
+@pytest.mark.parametrize("kind", ["default", "gbuffer_and_two_samples", "per_view_parallax", "image_only"])
+def test_chunks_in_threads_give_the_one_thread_render_bit_for_bit(kind, two_threads, monkeypatch):
+    """Eager on 2 torch threads, a batch of 4 or more chunks renders them in 2 threads of one torch
+    thread each: every buffer (and the G-buffer) is the one-thread render's bit for bit, progress
+    comes in order, and torch's thread count is the caller's after."""
+    from dataclasses import replace
+
+    from texrelief.scene import Shadows
+    scene = Scene(material=Material.preset("stones", size=32), grid=12)
+    cams = Cameras.orbit(9, elevation=40, distance=2.8, width=30, height=22)
+    kw = {"batch_size": 2}
+    if kind == "gbuffer_and_two_samples":
+        scene, kw = replace(scene, samples=2), {**kw, "keep_gbuffer": True}
+    elif kind == "per_view_parallax":
+        scene = replace(scene, displace=False, parallax=Parallax(mode="occlusion", layers=8),
+                        shadows=Shadows(enabled=True, layers=8), lights=(Light(position=(1.5, 0.6, 0.4)),))
+        kw = {**kw, "view_height_scales": [0.05 * (i % 4) for i in range(9)],
+              "view_lights": [(Light(position=(1.0 + 0.1 * i, 0.6, 0.4)),) for i in range(9)]}
+    elif kind == "image_only":
+        kw = {**kw, "outputs": ()}
+    names = _spy_chunk_threads(monkeypatch)
+    calls = []
+    got = render(scene, cams, progress=lambda d, t: calls.append((d, t)), **kw)
+    assert len(names) == 5 and all(n.startswith("texrelief-render") for n in names), names
+    assert calls == [(2, 9), (4, 9), (6, 9), (8, 9), (9, 9)] and torch.get_num_threads() == 2
+    names.clear()
+    torch.set_num_threads(1)
+    one = render(scene, cams, **kw)
+    assert names and not any(n.startswith("texrelief-render") for n in names)
+    for f in ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao", "coverage"):
+        a, b = getattr(got, f), getattr(one, f)
+        assert (a is None) == (b is None) and (a is None or torch.equal(a, b)), f
+    if kw.get("keep_gbuffer"):
+        for k in ("mask", "depth", "position", "uv", "normal", "tri_id", "bary"):
+            assert torch.equal(getattr(got.gbuffer, k), getattr(one.gbuffer, k)), k
+
+
+def test_chunks_stay_in_the_calling_thread_for_gradients_small_batches_and_tight_budgets(two_threads, monkeypatch):
+    """No chunk threads where autograd needs the graph (a map requiring grad), for a batch of fewer
+    than 4 chunks, or where they would not fit the memory budget; an error in a chunk's thread
+    reaches the caller, torch's thread count restored."""
+    from texrelief.render import estimate_memory
+    scene = Scene(material=Material.preset("stones", size=32), grid=8)
+    cams = Cameras.orbit(8, elevation=40, distance=2.8, width=20, height=16)
+    names = _spy_chunk_threads(monkeypatch)
+    albedo = scene.material.albedo.clone().requires_grad_(True)
+    from dataclasses import replace
+    graded = replace(scene, material=replace(scene.material, albedo=albedo))
+    render(graded, cams, batch_size=2).rgb.sum().backward()
+    assert albedo.grad is not None and albedo.grad.abs().sum() > 0
+    render(scene, cams, batch_size=3)  # 3 chunks
+    one = estimate_memory(scene, cams, 2)
+    render(scene, cams, batch_size=2, max_memory=one["total"] + 1)  # room for one chunk in flight, not two
+    assert names and not any(n.startswith("texrelief-render") for n in names)
+    two = estimate_memory(scene, cams, 2, workers=2)
+    assert two["chunk"] == 2 * one["chunk"] and two["total"] == one["total"] + one["chunk"]
+    render(scene, cams, batch_size=2, max_memory=two["total"])
+    assert any(n.startswith("texrelief-render") for n in names)
+    mod = sys.modules["texrelief.render"]
+    real = mod._render_samples
+
+    def failing(scene_, prep, cams_, sl, *a, **k):
+        if sl.start == 4:
+            raise RuntimeError("chunk 4 failed")
+        return real(scene_, prep, cams_, sl, *a, **k)
+    monkeypatch.setattr(mod, "_render_samples", failing)
+    with pytest.raises(RuntimeError, match="chunk 4 failed"):
+        render(scene, cams, batch_size=2)
+    assert torch.get_num_threads() == 2
+
+
 def test_view_height_scales_are_checked_and_kept_to_unstreamed_grids():
     from dataclasses import replace
 

@@ -32,7 +32,9 @@ ANISOTROPY = 8
 #: With more threads, a batch of at least 4 such chunks per thread gets chunks that many times
 #: larger: on 2 threads, 32 views of the default scene in chunks of 8 views take 7-9% less time
 #: than in chunks of 4 (eager and compiled) and peak memory stays 1.6x the returned buffers;
-#: smaller batches keep the one-thread chunks (with half the batch in flight the peak passes 2x)
+#: smaller batches keep the one-thread chunks (with half the batch in flight the peak passes 2x).
+#: Eager, such batches now render their one-thread chunks in threads instead (see
+#: :data:`CHUNK_WORKERS_MIN_CHUNKS`): the wider chunks are for compiled renders and gradients
 PIXELS_PER_CHUNK = 1 << 18
 PIXELS_PER_CHUNK_CUDA = 1 << 22
 #: compiled on a CPU, chunks up to this many pixels, still 2 or more per batch: a compiled chunk
@@ -80,11 +82,12 @@ def lazy_heights(scene: Scene) -> bool:
 
 
 def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch.float32, outputs=None,
-                    lattices: int | None = None) -> dict:
+                    lattices: int | None = None, workers: int = 1) -> dict:
     """Bytes a render needs: ``outputs`` (all views; of the buffers named in ``outputs``, as
-    :func:`render` takes it), ``maps_and_grid``, ``chunk`` (one chunk in flight) and their ``total``.
-    ``lattices``: the displaced grids stored (default: one a material element; :func:`render`'s
-    ``view_height_scales`` stores one a view)."""
+    :func:`render` takes it), ``maps_and_grid``, ``chunk`` (the chunks in flight: ``workers`` of
+    them, see :data:`CHUNK_WORKERS_MIN_CHUNKS`) and their ``total``. ``lattices``: the displaced
+    grids stored (default: one a material element; :func:`render`'s ``view_height_scales``
+    stores one a view)."""
     floats = sum(max(_FIELDS[f], 1) for f in _outputs(outputs) if f != "mask")
     fb = torch.finfo(dtype).bits // 8
     hw = cameras.width * cameras.height
@@ -98,7 +101,7 @@ def estimate_memory(scene: Scene, cameras: Cameras, batch_size: int, dtype=torch
         lattice *= 4
     out_bytes = b * hw * (floats * fb + 1)
     samples = scene.samples
-    chunk = min(batch_size, b) * hw * fb * (_WORK_FLOATS + (2 * floats if samples > 1 else 0)) + _FIXED_BYTES
+    chunk = (min(batch_size, b) * hw * fb * (_WORK_FLOATS + (2 * floats if samples > 1 else 0)) + _FIXED_BYTES) * workers
     return {"outputs": out_bytes, "maps_and_grid": maps + lattice, "chunk": chunk,
             "total": out_bytes + maps + lattice + chunk}
 
@@ -295,7 +298,9 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
             :class:`~texrelief.TexreliefError` names any other, and a device torch cannot use).
         batch_size: views rendered at once (default: :data:`PIXELS_PER_CHUNK` pixels per chunk
             on a CPU, wider with more threads for large batches and compiled, :data:`PIXELS_PER_CHUNK_CUDA`
-            on CUDA).
+            on CUDA). Eager on a CPU with several torch threads, a batch of 4 or more such chunks
+            renders them in as many threads of one torch thread each (:data:`CHUNK_WORKERS_MIN_CHUNKS`;
+            each view then its one-thread render bit for bit), unless a gradient is asked for.
         keep_gbuffer: also return the raw G-buffer.
         progress: optional callable ``progress(done_views, total_views)``, called after each
             chunk of views (once, with ``(B, B)``, where they are rendered in one chunk).
@@ -354,6 +359,14 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     lights = None if view_lights is None else _view_lights(view_lights, b, device, dtype)
     scales = None if view_height_scales is None else _view_height_scales(view_height_scales, scene, b)
     lattices = b if scales is not None and scene.displaced else None  # (one displaced grid a view)
+    workers = _chunk_workers(scene, cameras, device, compile, batch_size)
+    if workers > 1:  # (each thread's chunks of one-thread size, all of them in flight within the budget)
+        per = batch_size or max(1, PIXELS_PER_CHUNK // (cameras.height * cameras.width))
+        budget = max_memory if max_memory is not None else available_memory(device)
+        if estimate_memory(scene, cameras, per, dtype, fields, lattices, workers)["total"] > budget:
+            workers = 1
+        else:
+            batch_size = per
     batch_size = plan_batch(scene, cameras, max_memory, dtype, batch_size, fields, compile=compile, lattices=lattices)
     if max_memory is None:  # no budget: still within what the device has, split or refused before any work
         free = available_memory(device)
@@ -370,10 +383,15 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
         gb = None
         ahead = _raster_ahead(scene, cameras, batch_size, device)
         if ahead and max_memory is not None and estimate_memory(scene, cameras, batch_size, dtype, fields,
-                                                                lattices)["total"] \
-                + _ahead_bytes(cameras, ahead, batch_size) > max_memory:
+                                                                lattices, workers)["total"] \
+                + workers * _ahead_bytes(cameras, ahead, batch_size) > max_memory:
             ahead = 0  # (outside the plan: within the budget only where it leaves room for them)
         hw = cameras.height * cameras.width
+        if workers > 1:  # (eager on a CPU: chunks in threads of one torch thread each, see CHUNK_WORKERS)
+            out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
+            gb = GBuffer.empty(b, cameras.height, cameras.width, dtype, device) if keep_gbuffer else None
+            _render_in_workers(scene, prep, cameras, batch_size, ahead, out, gb, fields, progress, workers)
+            return RenderResult(**out, gbuffer=GBuffer(**gb) if keep_gbuffer else None)
         zgroup = out = None
         for s0 in range(0, b, batch_size):
             sl = slice(s0, min(b, s0 + batch_size))
@@ -394,18 +412,93 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
                 # 1.73); what the render holds at once is 1.40x either way
                 # (benchmarks/test_memory_bench.py's live_ratio), the speed the same
                 out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
-            dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
             if keep_gbuffer and gb is None:  # (the whole G-buffer too, each chunk written into its slice)
                 gb = GBuffer.empty(b, cameras.height, cameras.width, dtype, device)
-            gb_dest = {k: t[sl] for k, t in gb.items()} if keep_gbuffer else None
-            part = _render_samples(scene, prep, cameras[sl], sl, keep_gbuffer, fields, dest, zbuf, gb_dest)
-            if dest is None:
-                for f in fields:
-                    out[f][sl] = getattr(part, f)
-            del part
+            _chunk_into(scene, prep, cameras, sl, out, gb, fields, zbuf)
             if progress is not None:
                 progress(sl.stop, b)
     return RenderResult(**out, gbuffer=GBuffer(**gb) if keep_gbuffer else None)  # (gb: GBuffer.empty's, filled)
+
+
+def _chunk_into(scene: Scene, prep: "_Prepared", cameras: Cameras, sl: slice, out: dict, gb: dict | None,
+                fields: tuple, zbuf: torch.Tensor | None = None) -> None:
+    """Render the views ``sl`` into their slices of the result ``out`` (and of the G-buffer ``gb``)."""
+    dest = {f: t[sl] for f, t in out.items()} if scene.samples == 1 else None
+    gb_dest = {k: t[sl] for k, t in gb.items()} if gb is not None else None
+    part = _render_samples(scene, prep, cameras[sl], sl, gb is not None, fields, dest, zbuf, gb_dest)
+    if dest is None:
+        for f in fields:
+            out[f][sl] = getattr(part, f)
+
+
+#: eager on a CPU with T > 1 torch threads, a batch of at least this many chunks per thread
+#: renders its chunks (or its groups of chunks drawn ahead) in up to T Python threads of one torch
+#: thread each, instead of one chunk at a time on T threads: torch's operations free the GIL, and
+#: most of a chunk's thousands of operations, below torch's grain size, run on one thread anyway.
+#: Each view is then its one-thread render, bit for bit, whatever the thread count. The default
+#: scene on 2 threads (AMD machine, interleaved in one process): 16 views x0.71, 32 views x0.75, 64
+#: views x0.76 against chunk after chunk; resident peak (glibc's malloc as it is, after a trimmed
+#: heap, 3 processes each) 1.52-1.66x the returned buffers + maps for 16 views (1.57-1.59x chunk
+#: after chunk), 1.66-1.87x for 32 (1.57-1.62x). 8 views (2 chunks, the whole batch in flight)
+#: peaked at 2.33x and stay chunk after chunk. Peak memory grows by a chunk in flight a thread
+#: (:func:`estimate_memory`'s ``workers``). See :func:`_chunk_workers`
+CHUNK_WORKERS_MIN_CHUNKS = 2
+
+
+def _chunk_workers(scene: Scene, cameras: Cameras, device, compile: bool, batch_size: int | None) -> int:
+    """Python threads :func:`render` renders chunks in (1: chunk after chunk, on torch's threads):
+    torch's threads, eager on a CPU, where a batch has :data:`CHUNK_WORKERS_MIN_CHUNKS` chunks of
+    one-thread size (``batch_size``, or :data:`PIXELS_PER_CHUNK` pixels) per thread, and no
+    gradient is asked for (autograd's graph is built by one thread)."""
+    t = torch.get_num_threads()
+    if t < 2 or compile or torch.device(device).type != "cpu" or lazy_heights(scene):
+        return 1
+    if torch.is_grad_enabled() and _any_requires_grad(scene, cameras):
+        return 1
+    per = batch_size or max(1, PIXELS_PER_CHUNK // (cameras.height * cameras.width))
+    chunks = -(-len(cameras) // per)
+    return min(t, chunks // CHUNK_WORKERS_MIN_CHUNKS) if chunks >= 2 * CHUNK_WORKERS_MIN_CHUNKS else 1
+
+
+def _any_requires_grad(scene: Scene, cameras: Cameras) -> bool:
+    mat = scene.material
+    tensors = [mat.albedo, mat.height, mat.normal, mat.ao, cameras.eye, cameras.target, cameras.up, cameras.fov_y,
+               scene.height_scale]
+    return any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors)
+
+
+def _render_in_workers(scene: Scene, prep: "_Prepared", cameras: Cameras, batch_size: int, ahead: int, out: dict,
+                       gb: dict | None, fields: tuple, progress, workers: int) -> None:
+    """:func:`render`'s chunks (groups of ``ahead`` views drawn ahead, else single chunks) in
+    ``workers`` threads of one torch thread each, into the result ``out`` (disjoint slices);
+    ``progress`` after each group, in order, from the calling thread."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    b, hw = len(cameras), cameras.height * cameras.width
+    span = ahead or batch_size
+    threads = torch.get_num_threads()
+
+    def group(g0: int) -> None:
+        torch.set_num_threads(1)  # (this thread's OpenMP count; the caller's own is left as it is)
+        with _flush_denormals():  # (the flag is a thread's own)
+            g1 = min(b, g0 + span)
+            zgroup = _rasterize_views(prep, cameras[g0:g1], slice(g0, g1), ahead // batch_size) if ahead else None
+            for s0 in range(g0, g1, batch_size):
+                sl = slice(s0, min(g1, s0 + batch_size))
+                zbuf = zgroup[(s0 - g0) * hw:(sl.stop - g0) * hw] if ahead else None
+                _chunk_into(scene, prep, cameras, sl, out, gb, fields, zbuf)
+
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="texrelief-render")
+    try:
+        futures = [(g0, pool.submit(group, g0)) for g0 in range(0, b, span)]
+        for g0, f in futures:
+            f.result()
+            if progress is not None:
+                for s0 in range(g0, min(b, g0 + span), batch_size):
+                    progress(min(b, s0 + batch_size), b)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        torch.set_num_threads(threads)  # (torch's default for new threads, which the workers set to 1)
 
 
 #: the image fields of a RenderResult and their channels (0: a (B, H, W) image)
