@@ -784,11 +784,18 @@ def test_chunks_in_threads_give_the_one_thread_render_bit_for_bit(kind, two_thre
     if kw.get("keep_gbuffer"):
         for k in ("mask", "depth", "position", "uv", "normal", "tri_id", "bary"):
             assert torch.equal(getattr(got.gbuffer, k), getattr(one.gbuffer, k)), k
+    torch.set_num_threads(2)
+    names.clear()
+    for mode in (torch.inference_mode, torch.no_grad):  # (the caller's modes go to the chunk threads)
+        with mode():
+            again = render(scene, cams, **kw)
+        assert torch.equal(again.rgb, one.rgb) and again.rgb.is_inference() == (mode is torch.inference_mode)
+    assert len(names) == 10 and all(n.startswith("texrelief-render") for n in names)
 
 
 def test_chunks_stay_in_the_calling_thread_for_gradients_small_batches_and_tight_budgets(two_threads, monkeypatch):
     """No chunk threads where autograd needs the graph (a map requiring grad), for a batch of fewer
-    than 4 chunks, or where they would not fit the memory budget; an error in a chunk's thread
+    than 4 chunks, under CPU autocast, or where they would not fit the memory budget; an error in a chunk's thread
     reaches the caller, torch's thread count restored."""
     from texrelief.render import estimate_memory
     scene = Scene(material=Material.preset("stones", size=32), grid=8)
@@ -800,6 +807,8 @@ def test_chunks_stay_in_the_calling_thread_for_gradients_small_batches_and_tight
     render(graded, cams, batch_size=2).rgb.sum().backward()
     assert albedo.grad is not None and albedo.grad.abs().sum() > 0
     render(scene, cams, batch_size=3)  # 3 chunks
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # (the caller's own autocast state)
+        render(scene, cams, batch_size=2)
     one = estimate_memory(scene, cams, 2)
     render(scene, cams, batch_size=2, max_memory=one["total"] + 1)  # room for one chunk in flight, not two
     assert names and not any(n.startswith("texrelief-render") for n in names)

@@ -449,15 +449,23 @@ def _chunk_workers(scene: Scene, cameras: Cameras, device, compile: bool, batch_
     """Python threads :func:`render` renders chunks in (1: chunk after chunk, on torch's threads):
     torch's threads, eager on a CPU, where a batch has :data:`CHUNK_WORKERS_MIN_CHUNKS` chunks of
     one-thread size (``batch_size``, or :data:`PIXELS_PER_CHUNK` pixels) per thread, and no
-    gradient is asked for (autograd's graph is built by one thread)."""
+    gradient is asked for (autograd's graph is built by one thread), nor under CPU autocast."""
     t = torch.get_num_threads()
-    if t < 2 or compile or torch.device(device).type != "cpu" or lazy_heights(scene):
+    if t < 2 or compile or torch.device(device).type != "cpu" or lazy_heights(scene) or _autocast_on():
         return 1
     if torch.is_grad_enabled() and _any_requires_grad(scene, cameras):
         return 1
     per = batch_size or max(1, PIXELS_PER_CHUNK // (cameras.height * cameras.width))
     chunks = -(-len(cameras) // per)
     return min(t, chunks // CHUNK_WORKERS_MIN_CHUNKS) if chunks >= 2 * CHUNK_WORKERS_MIN_CHUNKS else 1
+
+
+def _autocast_on() -> bool:
+    """Whether the caller renders under CPU autocast (a thread's own state, not the chunk threads')."""
+    try:
+        return torch.is_autocast_enabled("cpu")
+    except TypeError:  # (torch before 2.4)
+        return torch.is_autocast_cpu_enabled()
 
 
 def _any_requires_grad(scene: Scene, cameras: Cameras) -> bool:
@@ -477,10 +485,12 @@ def _render_in_workers(scene: Scene, prep: "_Prepared", cameras: Cameras, batch_
     b, hw = len(cameras), cameras.height * cameras.width
     span = ahead or batch_size
     threads = torch.get_num_threads()
+    # the caller's modes, a thread's own: the result made under inference mode can only be written in it
+    inference, grad = torch.is_inference_mode_enabled(), torch.is_grad_enabled()
 
     def group(g0: int) -> None:
         torch.set_num_threads(1)  # (this thread's OpenMP count; the caller's own is left as it is)
-        with _flush_denormals():  # (the flag is a thread's own)
+        with torch.inference_mode(inference), torch.set_grad_enabled(grad), _flush_denormals():  # (the flag too)
             g1 = min(b, g0 + span)
             zgroup = _rasterize_views(prep, cameras[g0:g1], slice(g0, g1), ahead // batch_size) if ahead else None
             for s0 in range(g0, g1, batch_size):
