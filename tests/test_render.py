@@ -749,7 +749,8 @@ def _spy_chunk_threads(monkeypatch) -> list:
     return names
 
 
-@pytest.mark.parametrize("kind", ["default", "gbuffer_and_two_samples", "per_view_parallax", "image_only"])
+@pytest.mark.parametrize("kind", ["default", "gbuffer_and_two_samples", "per_view_parallax", "image_only",
+                                  "per_view_maps"])
 def test_chunks_in_threads_give_the_one_thread_render_bit_for_bit(kind, two_threads, monkeypatch):
     """Eager on 2 torch threads, a batch of 4 or more chunks renders them in 2 threads of one torch
     thread each: every buffer (and the G-buffer) is the one-thread render's bit for bit, progress
@@ -769,6 +770,11 @@ def test_chunks_in_threads_give_the_one_thread_render_bit_for_bit(kind, two_thre
               "view_lights": [(Light(position=(1.0 + 0.1 * i, 0.6, 0.4)),) for i in range(9)]}
     elif kind == "image_only":
         kw = {**kw, "outputs": ()}
+    elif kind == "per_view_maps":  # (a material of B maps: each chunk takes its views' slices)
+        mats = [Material.preset(n, size=32) for n in ("stones", "bricks", "stones", "bricks")]
+        maps = {k: torch.cat([getattr(m, k) for m in mats] * 2 + [getattr(mats[0], k)]) for k in
+                ("albedo", "height", "normal", "ao")}
+        scene = replace(scene, material=Material(**maps))
     names = _spy_chunk_threads(monkeypatch)
     calls = []
     got = render(scene, cams, progress=lambda d, t: calls.append((d, t)), **kw)
