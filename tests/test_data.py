@@ -111,7 +111,7 @@ def test_samples_sharing_a_scene_render_together_as_they_do_alone():
 
 
 def test_samples_sharing_a_scene_render_in_one_call_by_default(monkeypatch):
-    """Batching pays on the CPU too (16 views of one scene in one call ~0.8x the time of 16 calls,
+    """Batching pays on the CPU too (16 views of one scene in one call ~0.76x the time of 16 calls,
     one thread): by default the samples of a shared scene go to render() together; with
     batch_size the calls are as given; samples of different scenes are never mixed."""
     import texrelief.data as D

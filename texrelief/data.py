@@ -168,8 +168,8 @@ def render_samples(spec: Spec, indices: Sequence[int], device=None, batch_size: 
     :func:`render` call, each view with its own light and height scale (``view_lights``,
     ``view_height_scales``), ``batch_size``
     views at a time (default: render's own chunks, as many views as fit its memory budget; on the
-    CPU 16 samples of one scene rendered together take ~0.8x the time of 16 one at a time on one
-    thread, ~0.6x on two); the list is in the order of ``indices``. Each sample is the one
+    CPU 16 samples of one scene rendered together take ~0.76x the time of 16 one at a time on one
+    thread, ~0.52x on two); the list is in the order of ``indices``. Each sample is the one
     rendered alone, bit for bit. ``compile`` is render's (the samples then agree with eager ones
     to ~1e-4, not bit for bit).
 
