@@ -359,9 +359,8 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
     lights = None if view_lights is None else _view_lights(view_lights, b, device, dtype)
     scales = None if view_height_scales is None else _view_height_scales(view_height_scales, scene, b)
     lattices = b if scales is not None and scene.displaced else None  # (one displaced grid a view)
-    workers = _chunk_workers(scene, cameras, device, compile, batch_size)
+    workers, per = _chunk_workers(scene, cameras, device, compile, batch_size)
     if workers > 1:  # (each thread's chunks of one-thread size, all of them in flight within the budget)
-        per = batch_size or max(1, PIXELS_PER_CHUNK // (cameras.height * cameras.width))
         budget = max_memory if max_memory is not None else available_memory(device)
         if estimate_memory(scene, cameras, per, dtype, fields, lattices, workers)["total"] > budget:
             workers = 1
@@ -386,37 +385,31 @@ def render(scene: Scene, cameras: Cameras, device=None, dtype=None, batch_size: 
                                                                 lattices, workers)["total"] \
                 + workers * _ahead_bytes(cameras, ahead, batch_size) > max_memory:
             ahead = 0  # (outside the plan: within the budget only where it leaves room for them)
-        hw = cameras.height * cameras.width
         if workers > 1:  # (eager on a CPU: chunks in threads of one torch thread each, see CHUNK_WORKERS)
             out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
             gb = GBuffer.empty(b, cameras.height, cameras.width, dtype, device) if keep_gbuffer else None
             _render_in_workers(scene, prep, cameras, batch_size, ahead, out, gb, fields, progress, workers)
             return RenderResult(**out, gbuffer=GBuffer(**gb) if keep_gbuffer else None)
-        zgroup = out = None
-        for s0 in range(0, b, batch_size):
-            sl = slice(s0, min(b, s0 + batch_size))
-            zbuf = None
-            if ahead:  # the z-buffers of `ahead` views at once, then their chunks shaded one by one
-                g0 = s0 - s0 % ahead  # the group's first view
-                if s0 == g0:
-                    zgroup = _rasterize_views(prep, cameras[g0:g0 + ahead], slice(g0, g0 + ahead), ahead // batch_size)
-                zbuf = zgroup[(s0 - g0) * hw:(sl.stop - g0) * hw]
-            if out is None:
-                # the whole result, allocated once; each chunk of views is assembled straight into
-                # its slice. Allocated after the first group's z-buffers are drawn ahead: once
-                # glibc's mmap threshold has risen (after a first render) the rasterizer's freed
-                # blocks (~60 MB for 16 views) stay in its heap, and the result then takes part of
-                # them instead of pages of its own. 16 views compiled, one thread, 6 processes
-                # each, after a trimmed heap: resident peak 1.66-1.81x the returned buffers + maps,
-                # against 1.79-2.02x allocated before (19 processes since: 1.66-2.03x, median
-                # 1.73); what the render holds at once is 1.40x either way
-                # (benchmarks/test_memory_bench.py's live_ratio), the speed the same
-                out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
-            if keep_gbuffer and gb is None:  # (the whole G-buffer too, each chunk written into its slice)
-                gb = GBuffer.empty(b, cameras.height, cameras.width, dtype, device)
-            _chunk_into(scene, prep, cameras, sl, out, gb, fields, zbuf)
-            if progress is not None:
-                progress(sl.stop, b)
+        out = None
+        span = ahead or batch_size
+        for g0 in range(0, b, span):  # (groups of `ahead` views: their z-buffers at once, then chunk by chunk)
+            for sl, zbuf in _group_chunks(prep, cameras, g0, span, batch_size, ahead):
+                if out is None:
+                    # the whole result, allocated once; each chunk of views is assembled straight into
+                    # its slice. Allocated after the first group's z-buffers are drawn ahead: once
+                    # glibc's mmap threshold has risen (after a first render) the rasterizer's freed
+                    # blocks (~60 MB for 16 views) stay in its heap, and the result then takes part of
+                    # them instead of pages of its own. 16 views compiled, one thread, 6 processes
+                    # each, after a trimmed heap: resident peak 1.66-1.81x the returned buffers + maps,
+                    # against 1.79-2.02x allocated before (19 processes since: 1.66-2.03x, median
+                    # 1.73); what the render holds at once is 1.40x either way
+                    # (benchmarks/test_memory_bench.py's live_ratio), the speed the same
+                    out = {f: _new_image(f, b, cameras.height, cameras.width, dtype, device) for f in fields}
+                if keep_gbuffer and gb is None:  # (the whole G-buffer too, each chunk written into its slice)
+                    gb = GBuffer.empty(b, cameras.height, cameras.width, dtype, device)
+                _chunk_into(scene, prep, cameras, sl, out, gb, fields, zbuf)
+                if progress is not None:
+                    progress(sl.stop, b)
     return RenderResult(**out, gbuffer=GBuffer(**gb) if keep_gbuffer else None)  # (gb: GBuffer.empty's, filled)
 
 
@@ -445,19 +438,20 @@ def _chunk_into(scene: Scene, prep: "_Prepared", cameras: Cameras, sl: slice, ou
 CHUNK_WORKERS_MIN_CHUNKS = 2
 
 
-def _chunk_workers(scene: Scene, cameras: Cameras, device, compile: bool, batch_size: int | None) -> int:
-    """Python threads :func:`render` renders chunks in (1: chunk after chunk, on torch's threads):
-    torch's threads, eager on a CPU, where a batch has :data:`CHUNK_WORKERS_MIN_CHUNKS` chunks of
-    one-thread size (``batch_size``, or :data:`PIXELS_PER_CHUNK` pixels) per thread, and no
-    gradient is asked for (autograd's graph is built by one thread), nor under CPU autocast."""
+def _chunk_workers(scene: Scene, cameras: Cameras, device, compile: bool, batch_size: int | None) -> tuple:
+    """``(threads, views a chunk)``: the Python threads :func:`render` renders chunks in, and the
+    chunks' one-thread size (``batch_size``, or :data:`PIXELS_PER_CHUNK` pixels). Torch's threads,
+    eager on a CPU, where a batch has :data:`CHUNK_WORKERS_MIN_CHUNKS` such chunks per thread, and
+    no gradient is asked for (autograd's graph is built by one thread), nor under CPU autocast;
+    else 1 (chunk after chunk, on torch's threads)."""
+    per = batch_size or max(1, PIXELS_PER_CHUNK // (cameras.height * cameras.width))
     t = torch.get_num_threads()
     if t < 2 or compile or torch.device(device).type != "cpu" or lazy_heights(scene) or _autocast_on():
-        return 1
+        return 1, per
     if torch.is_grad_enabled() and _any_requires_grad(scene, cameras):
-        return 1
-    per = batch_size or max(1, PIXELS_PER_CHUNK // (cameras.height * cameras.width))
+        return 1, per
     chunks = -(-len(cameras) // per)
-    return min(t, chunks // CHUNK_WORKERS_MIN_CHUNKS) if chunks >= 2 * CHUNK_WORKERS_MIN_CHUNKS else 1
+    return (min(t, chunks // CHUNK_WORKERS_MIN_CHUNKS) if chunks >= 2 * CHUNK_WORKERS_MIN_CHUNKS else 1), per
 
 
 def _autocast_on() -> bool:
@@ -475,6 +469,17 @@ def _any_requires_grad(scene: Scene, cameras: Cameras) -> bool:
     return any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors)
 
 
+def _group_chunks(prep: "_Prepared", cameras: Cameras, g0: int, span: int, batch_size: int, ahead: int):
+    """The chunks ``(views slice, z-buffer or None)`` of the views ``g0 .. g0 + span``: with
+    ``ahead`` (= ``span``), their z-buffers drawn at once first, then each chunk's slice of them."""
+    b, hw = len(cameras), cameras.height * cameras.width
+    g1 = min(b, g0 + span)
+    zgroup = _rasterize_views(prep, cameras[g0:g1], slice(g0, g1), ahead // batch_size) if ahead else None
+    for s0 in range(g0, g1, batch_size):
+        sl = slice(s0, min(g1, s0 + batch_size))
+        yield sl, (zgroup[(s0 - g0) * hw:(sl.stop - g0) * hw] if ahead else None)
+
+
 def _render_in_workers(scene: Scene, prep: "_Prepared", cameras: Cameras, batch_size: int, ahead: int, out: dict,
                        gb: dict | None, fields: tuple, progress, workers: int) -> None:
     """:func:`render`'s chunks (groups of ``ahead`` views drawn ahead, else single chunks) in
@@ -482,7 +487,7 @@ def _render_in_workers(scene: Scene, prep: "_Prepared", cameras: Cameras, batch_
     ``progress`` after each group, in order, from the calling thread."""
     from concurrent.futures import ThreadPoolExecutor
 
-    b, hw = len(cameras), cameras.height * cameras.width
+    b = len(cameras)
     span = ahead or batch_size
     threads = torch.get_num_threads()
     # the caller's modes, a thread's own: the result made under inference mode can only be written in it
@@ -491,11 +496,7 @@ def _render_in_workers(scene: Scene, prep: "_Prepared", cameras: Cameras, batch_
     def group(g0: int) -> None:
         torch.set_num_threads(1)  # (this thread's OpenMP count; the caller's own is left as it is)
         with torch.inference_mode(inference), torch.set_grad_enabled(grad), _flush_denormals():  # (the flag too)
-            g1 = min(b, g0 + span)
-            zgroup = _rasterize_views(prep, cameras[g0:g1], slice(g0, g1), ahead // batch_size) if ahead else None
-            for s0 in range(g0, g1, batch_size):
-                sl = slice(s0, min(g1, s0 + batch_size))
-                zbuf = zgroup[(s0 - g0) * hw:(sl.stop - g0) * hw] if ahead else None
+            for sl, zbuf in _group_chunks(prep, cameras, g0, span, batch_size, ahead):
                 _chunk_into(scene, prep, cameras, sl, out, gb, fields, zbuf)
 
     pool = ThreadPoolExecutor(workers, thread_name_prefix="texrelief-render")
