@@ -276,3 +276,28 @@ def test_render_says_it_compiles_first(tmp_path, monkeypatch, capsys):
     assert "compiling" in err and "10-60 s" in err and calls and all(calls)
     assert cli.main(["render", str(p), "--out", str(tmp_path / "b"), "--compile", "--quiet"]) == 0
     assert capsys.readouterr().err == ""
+
+
+def test_bench_names_the_commit_from_git_or_from_texrelief_commit(monkeypatch):
+    """``texrelief bench``'s first line names this checkout's commit as git says it, or
+    ``TEXRELIEF_COMMIT`` where set (a copy without ``.git``: the GPU machine's)."""
+    import importlib
+    import os
+    import shutil
+    import subprocess
+
+    from texrelief.bench import run_bench
+    rm = importlib.import_module("texrelief.render")
+    monkeypatch.setattr(rm, "render", lambda scene, cams, **kw: None)
+
+    def header():
+        lines = []
+        run_bench(rounds=1, out=lines.append, cases=["default"])
+        return lines[0]
+    monkeypatch.setenv("TEXRELIEF_COMMIT", "0123abc")
+    assert "commit 0123abc," in header()
+    monkeypatch.delenv("TEXRELIEF_COMMIT")
+    here = os.path.dirname(os.path.abspath(__file__))
+    git = shutil.which("git") and subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                                 text=True, cwd=here).stdout.strip()
+    assert f"commit {git or 'unknown'}," in header()

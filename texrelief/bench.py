@@ -46,6 +46,10 @@ def standard_views(n: int, size: int = 256, device=None):
 
 
 def _commit() -> str:
+    """The git commit of this checkout (``TEXRELIEF_COMMIT`` where set: a copy without ``.git``,
+    as the GPU machine gets, see ``benchmarks/gpu_check.sh``)."""
+    if os.environ.get("TEXRELIEF_COMMIT"):
+        return os.environ["TEXRELIEF_COMMIT"]
     try:
         here = os.path.dirname(os.path.abspath(__file__))
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here,
