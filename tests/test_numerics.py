@@ -265,3 +265,53 @@ def test_shadow_softness_from_0_to_tiny_to_huge(softness):
     not 0 / 0 = NaN."""
     render_all([{"eye": [0.0, 1.5, 2.0]}, DOWN, elev(1.0, az=30.0)], grid=4,
                light={"position": [0.3, 0.05, 0.2]}, shadows={"enabled": True, "layers": 4, "softness": softness})
+
+
+#: operations whose float32 (and half) precision torch lowers where a script asks it to (TF32 on
+#: CUDA: ``torch.set_float32_matmul_precision("high")`` for matrix products, cudnn.allow_tf32 --
+#: on by default -- for convolutions; bfloat16 on CPUs with oneDNN's reduced-precision modes)
+_REDUCIBLE = {"mm", "bmm", "addmm", "addbmm", "baddbmm", "matmul", "mv", "addmv", "dot", "vdot", "linear",
+              "einsum", "tensordot", "convolution", "_convolution", "conv1d", "conv2d", "conv3d",
+              "cudnn_convolution", "mkldnn_convolution", "_slow_conv2d_forward", "slow_conv3d_forward"}
+
+
+def test_no_float32_matrix_product_or_convolution_whose_precision_a_script_can_lower():
+    """Materials (derived normal and AO maps), cameras, the grid's and a mesh's rasterization, and
+    the shading of every parallax mode with shadows and supersampling: every operation traced, none
+    a float32 (or half) matrix product or convolution, which torch runs in TF32 or bfloat16 once a
+    script allows it (a training script's ``set_float32_matmul_precision("high")``), moving
+    vertices and derived normals by ~1e-3. (In float64 they are exact to that precision anyway.)"""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from texrelief import Cameras, Parallax, Scene, Shadows
+    from texrelief.raster import rasterize
+
+    seen = []
+
+    class Spy(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func.overloadpacket.__name__
+            if name in _REDUCIBLE:
+                dts = {a.dtype for a in args if isinstance(a, torch.Tensor)}
+                seen.append((name, sorted(str(d) for d in dts)))
+            return func(*args, **(kwargs or {}))
+
+    def lowered():
+        return [(n, d) for n, d in seen if any(x in ("torch.float32", "torch.float16", "torch.bfloat16") for x in d)]
+    # the spy sees a float32 matrix product (so that the assertions below can fail)
+    with Spy():
+        torch.ones(2, 3) @ torch.ones(3, 2)
+    assert lowered() == [("mm", ["torch.float32"])]
+    seen.clear()
+    with Spy():
+        stones = Material.preset("stones", size=64)  # (normal and AO maps derived from the heights)
+        derived = Material.from_tensors(albedo=stones.albedo, height=stones.height).derive()
+        cams = Cameras.orbit(2, width=24, height=20)
+        for mode in ("none", "occlusion", "relief"):
+            scene = Scene(material=derived, grid=8, parallax=Parallax(mode=mode, layers=8), samples=2,
+                          shadows=Shadows(enabled=True))
+            render(scene, cams)
+        verts = torch.tensor([[-1.0, 0.0, -1.0], [1.0, 0.0, -1.0], [0.0, 0.3, 1.0]])
+        rasterize(verts, torch.tensor([[0, 1, 2]]), cams)
+        cams.full_matrix()
+    assert lowered() == [], lowered()

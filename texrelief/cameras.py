@@ -247,7 +247,7 @@ class Cameras:
         r = torch.stack([s, u, b], 1)  # (B, 3, 3)
         m = torch.zeros(len(self), 4, 4, dtype=self.dtype, device=self.device)
         m[:, :3, :3] = r
-        m[:, :3, 3] = -(r @ self.eye[:, :, None])[:, :, 0]
+        m[:, :3, 3] = -(r * self.eye[:, None, :]).sum(-1)  # (see full_matrix: no matmul)
         m[:, 3, 3] = 1
         return m
 
@@ -268,8 +268,14 @@ class Cameras:
         return m
 
     def full_matrix(self) -> torch.Tensor:
-        """World to clip ``(B, 4, 4)`` = projection @ view."""
-        return self.projection_matrix() @ self.view_matrix()
+        """World to clip ``(B, 4, 4)`` = projection @ view.
+
+        Multiplied out elementwise, not by a matrix product: torch computes float32 matrix products
+        in TF32 (10 bits of mantissa) on CUDA, or in bfloat16 on some CPUs, once a script asks for
+        it (``torch.set_float32_matmul_precision("high")``, common in training code), which would
+        move every vertex by ~1e-3 of the image."""
+        p, v = self.projection_matrix(), self.view_matrix()
+        return (p[:, :, :, None] * v[:, None, :, :]).sum(2)
 
     def intrinsics(self) -> torch.Tensor:
         """OpenCV pinhole ``K`` ``(B, 3, 3)`` in pixels (pixel (c, r) centre at (c, r))."""

@@ -85,7 +85,10 @@ def normal_from_height(height: torch.Tensor, height_scale: float = 0.2,
     height = _working(given)
     s = check_finite_number(height_scale, "normal_from_height(): height_scale")
     h, w = height.shape[-2:]
-    grad = spatial_gradient(_wrap_pad(height, 1, 1), mode="sobel", order=1, normalized=True)
+    # the Sobel filter (a convolution) in float64: torch runs float32 convolutions in TF32 on CUDA
+    # by default (cudnn.allow_tf32), 10 bits of mantissa, and in bfloat16 on CPUs where asked to;
+    # the derived map is then the same on every device and setting (512 x 512: 48 ms against 46)
+    grad = spatial_gradient(_wrap_pad(height.double(), 1, 1), mode="sobel", order=1, normalized=True)
     grad = grad[:, 0, :, 1:-1, 1:-1]                  # (M, 2, H, W): d/dcol, d/drow per texel
     dh_du = grad[:, 0:1] * w
     dh_dv = grad[:, 1:2] * (-h)

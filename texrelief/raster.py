@@ -1033,8 +1033,11 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, cameras, triangle_chunk:
                          verts.new_zeros(b, h, w, 3), verts.new_zeros(b, h, w),
                          torch.zeros(b, h, w, dtype=torch.bool, device=verts.device))
     mats = cameras.full_matrix().to(verts.dtype)
-    vh = torch.cat([verts, torch.ones_like(verts[..., :1])], -1)  # (Bv, V, 4)
-    clip = torch.einsum("bij,bvj->bvi", mats[:, [0, 1, 3]], vh.expand(b, -1, -1))  # (B, V, 3)
+    m = mats[:, None, [0, 1, 3]]  # (B, 1, 3, 4): rows x, y, w of clip space
+    # multiplied out (no einsum / matrix product: TF32 or bfloat16 where a script allows them, see
+    # Cameras.full_matrix)
+    clip = (verts[..., None, 0] * m[..., 0] + verts[..., None, 1] * m[..., 1] + verts[..., None, 2] * m[..., 2]
+            + m[..., 3])  # (B, V, 3)
     zbuf = new_zbuffer(b, h, w, verts.device)
     with torch.inference_mode():  # (see rasterize_grid; the barycentrics below keep their gradient)
         for f0 in range(0, faces.shape[0], triangle_chunk):
