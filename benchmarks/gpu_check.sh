@@ -13,9 +13,9 @@
 # Steps, the most wanted first, each under its own cap and all within GPU_CHECK_BUDGET seconds
 # (default 540, under the tool's 600 per call, so that the log ends with its summary): views/s of
 # the standard cases eager (targets 1-3), 256 views a call (target 7's batch), one view a call
-# against 32 (target 6), the core tests on CUDA, then the same compiled (first compilation
-# included in its cap), last this machine's 16 CPU cores compiled with and without Inductor's
-# cpp.dynamic_threads. Everything goes to ${OUT:-.}/gpu_check.log as it runs. A step cut by its cap
+# against 32 (target 6), the core tests on CUDA, the rasterizer's candidate chunk (A/B,
+# benchmarks/candidate_chunk.py), then the same compiled (first compilation included in its cap),
+# last this machine's 16 CPU cores compiled with and without Inductor's cpp.dynamic_threads. Everything goes to ${OUT:-.}/gpu_check.log as it runs. A step cut by its cap
 # says so and the next one runs.
 #
 #     bash benchmarks/gpu_check.sh --dry-run   # here: every step on the CPU, quick cases, tests
@@ -33,6 +33,7 @@ if [ "${1:-}" = "--dry-run" ]; then
   QUICK=(--quick)
   ROUNDS=1
   TESTS+=(--collect-only)
+  CHUNK_VIEWS=4
 fi
 BUDGET="${GPU_CHECK_BUDGET:-540}"
 START=$(date +%s)
@@ -92,6 +93,9 @@ if '$DEV' == 'cuda': print(torch.cuda.get_device_name(0), torch.cuda.get_device_
   step "core tests on $DEV" 150 python3 -m pytest "${TESTS[@]}" -k "not compiled" tests/test_render.py \
       tests/test_raster.py tests/test_against_reference.py tests/test_antialias.py tests/test_beyond.py \
       tests/test_lazy_heights.py --device "$DEV"
+  # the rasterizer's candidate chunk on the GPU (fewer, larger dense calls: ~20% fewer kernels)
+  step "candidate chunk A/B, 256 views" 60 python3 benchmarks/candidate_chunk.py --device "$DEV" \
+      --views "${CHUNK_VIEWS:-256}" --rounds "$((ROUNDS > 5 ? 5 : ROUNDS))"
   step "compiled, 256 views a call (target 7; compiles first)" 150 "${B[@]}" --compile --case default --case image --views 256
   step "compiled, standard cases" 120 "${B[@]}" --compile
   C=(python3 -m texrelief bench --compile --rounds "$ROUNDS" "${QUICK[@]}" --case default --case image)
