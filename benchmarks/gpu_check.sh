@@ -13,8 +13,8 @@
 # Steps, the most wanted first, each under its own cap and all within GPU_CHECK_BUDGET seconds
 # (default 540, under the tool's 600 per call, so that the log ends with its summary): views/s of
 # the standard cases eager (targets 1-3), 256 views a call (target 7's batch), one view a call
-# against 32 (target 6), the core tests on CUDA, the rasterizer's candidate chunk (A/B,
-# benchmarks/candidate_chunk.py), then the same compiled (first compilation included in its cap),
+# against 32 (target 6), the core tests on CUDA, the chunk sizes (A/B, benchmarks/chunk_sizes.py),
+# then the same compiled (first compilation included in its cap),
 # last this machine's 16 CPU cores compiled with and without Inductor's cpp.dynamic_threads. Everything goes to ${OUT:-.}/gpu_check.log as it runs. A step cut by its cap
 # says so and the next one runs.
 #
@@ -93,8 +93,9 @@ if '$DEV' == 'cuda': print(torch.cuda.get_device_name(0), torch.cuda.get_device_
   step "core tests on $DEV" 150 python3 -m pytest "${TESTS[@]}" -k "not compiled" tests/test_render.py \
       tests/test_raster.py tests/test_against_reference.py tests/test_antialias.py tests/test_beyond.py \
       tests/test_lazy_heights.py --device "$DEV"
-  # the rasterizer's candidate chunk on the GPU (fewer, larger dense calls: ~20% fewer kernels)
-  step "candidate chunk A/B, 256 views" 60 python3 benchmarks/candidate_chunk.py --device "$DEV" \
+  # the sizes a render is cut into, on the GPU: larger ones issue fewer kernels (at 256 views, all
+  # three larger: 14,400 ATen operations against 29,300, counted on tests/fake_cuda.py's GPU)
+  step "chunk sizes A/B, 256 views" 60 python3 benchmarks/chunk_sizes.py --device "$DEV" \
       --views "${CHUNK_VIEWS:-256}" --rounds "$((ROUNDS > 5 ? 5 : ROUNDS))"
   step "compiled, 256 views a call (target 7; compiles first)" 150 "${B[@]}" --compile --case default --case image --views 256
   step "compiled, standard cases" 120 "${B[@]}" --compile
