@@ -135,3 +135,30 @@ def test_mesh_rasterizer_and_memory_budget_on_the_emulated_gpu():
     with fake_cuda.fake_cuda(free=1 << 20):  # 1 MiB free: refused
         with pytest.raises(TexreliefError, match="memory"):
             render(scene, Cameras.orbit(4, width=256, height=256), device="cuda")
+
+
+def test_the_commands_on_the_emulated_gpu_write_the_cpu_files(tmp_path):
+    """``texrelief render`` and ``texrelief generate`` with ``--device cuda`` (every result brought
+    back to the host before it is written): byte for byte the files of the CPU commands."""
+    pytest.importorskip("webdataset")
+    from texrelief.cli import main
+    runs = {"render": ["render", "--out", "{}/r"], "generate": ["generate", "--out", "{}/g", "--count", "6",
+                                                               "--shard-size", "3", "--quiet"]}
+    for where, extra in (("cpu", []), ("gpu", ["--device", "cuda"])):
+        for argv in runs.values():
+            args = [a.format(tmp_path / where) for a in argv] + extra
+            if where == "gpu":
+                with fake_cuda.fake_cuda():
+                    assert main(args) == 0
+            else:
+                assert main(args) == 0
+    cpu_files = sorted(p.relative_to(tmp_path / "cpu") for p in (tmp_path / "cpu").rglob("*") if p.is_file())
+    gpu_files = sorted(p.relative_to(tmp_path / "gpu") for p in (tmp_path / "gpu").rglob("*") if p.is_file())
+    assert cpu_files == gpu_files and any(p.suffix == ".tar" for p in cpu_files) \
+        and any(p.name == "contact_sheet.png" for p in cpu_files)
+    for p in cpu_files:
+        want, got = (tmp_path / "cpu" / p).read_bytes(), (tmp_path / "gpu" / p).read_bytes()
+        if b'"device": "cuda"' in got:  # (generate's manifest records the device each shard was rendered on)
+            assert b'"device": "cpu"' in want and b'"device": "cpu"' not in got, p
+            got = got.replace(b'"device": "cuda"', b'"device": "cpu"')
+        assert got == want, p
