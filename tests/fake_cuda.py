@@ -159,10 +159,27 @@ class _Ops(TorchDispatchMode):
         return _run(func, args, kwargs or {})
 
 
+def _forget_cuda_caches() -> None:
+    """Drop texrelief's per-device caches of 'CUDA' (their tensors are emulated ones)."""
+    from texrelief import data, raster
+
+    def on_cuda(key) -> bool:
+        parts = key if isinstance(key, tuple) else (key,)
+        return any((isinstance(x, torch.device) and x.type == "cuda") or (isinstance(x, str) and x.startswith("cuda"))
+                   for x in parts)
+    for cache in (raster._BLOCK_OFFSETS, raster._CLASS_TABLES, data._MATERIALS):
+        for key in [k for k in cache if on_cuda(k)]:
+            del cache[key]
+
+
 @contextlib.contextmanager
 def fake_cuda(free: int = 40 << 30, total: int = 80 << 30):
-    """Within this block ``cuda`` is an emulated GPU with ``free`` of ``total`` bytes free."""
+    """Within this block ``cuda`` is an emulated GPU with ``free`` of ``total`` bytes free (not on
+    a machine with a real one: the two would meet in texrelief's per-device caches)."""
+    if torch.cuda.is_available():
+        raise RuntimeError("fake_cuda: this machine has a CUDA device; use it instead")
     syncs.clear()
+    _forget_cuda_caches()
     patches = {"is_available": lambda: True, "synchronize": lambda *a, **k: None,
                "mem_get_info": lambda *a, **k: (free, total), "memory_reserved": lambda *a, **k: 0,
                "memory_allocated": lambda *a, **k: 0, "current_device": lambda: 0, "device_count": lambda: 1,
@@ -170,6 +187,7 @@ def fake_cuda(free: int = 40 << 30, total: int = 80 << 30):
     with contextlib.ExitStack() as stack:
         for name, fn in patches.items():
             stack.enter_context(mock.patch(f"torch.cuda.{name}", fn))
+        stack.callback(_forget_cuda_caches)
         stack.enter_context(_Functions())
         stack.enter_context(_Ops())
         yield

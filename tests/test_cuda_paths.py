@@ -13,6 +13,8 @@ import torch
 
 from texrelief import Cameras, Material, Parallax, Scene, Shadows, TexreliefError, render
 
+if torch.cuda.is_available():
+    pytest.skip("a real GPU is here: the suite's --device cuda runs the CUDA paths on it", allow_module_level=True)
 fake_cuda = pytest.importorskip("fake_cuda", reason="the emulated CUDA device needs torch's dispatch hooks")
 from fake_cuda import FakeCuda, Mismatch, syncs  # noqa: E402
 
