@@ -142,9 +142,10 @@ class _Functions(TorchFunctionMode):
             out = func(*args, **kwargs)
         except (RuntimeError, AssertionError) as e:
             text = str(e)
-            if not any(isinstance(x, FakeCuda) for x in leaves) or not (
-                    "not linked with support for cuda" in text or "not supported for tensor subclasses" in text
-                    or "not compiled with CUDA" in text):
+            # (a CPU build: "not linked with support for cuda devices"; a CUDA build without a GPU or
+            # driver: "CUDA driver version is insufficient", "no CUDA GPUs are available", ...)
+            if not any(isinstance(x, FakeCuda) for x in leaves) or "same device" in text or not (
+                    "cuda" in text.lower() or "not supported for tensor subclasses" in text):
                 raise
             _check_mixed(func, leaves)
             a, k = _unwrap((args, kwargs))

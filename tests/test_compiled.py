@@ -251,8 +251,9 @@ with compiling():
     got = raster._vertex_records(x, x.flip(0), torch.full_like(x, 2.0), 16, 16)
 assert not inductor_config.cpp.dynamic_threads  # restored after the block
 assert torch.equal(got, raster._vertex_records.eager(x, x.flip(0), torch.full_like(x, 2.0), 16, 16))
+# (the kernels' sources: they include Inductor's prefix header, or, torch 2.3, define `kernel`)
 kernels = [p for p in glob.glob(os.path.join(os.environ["TORCHINDUCTOR_CACHE_DIR"], "**", "*.cpp"), recursive=True)
-           if "cpp_prefix.h" in open(p).read()]
+           if any(m in open(p).read() for m in ("cpp_prefix.h", "void kernel("))]
 assert kernels, "no kernel source written"
 print(sum("#pragma omp parallel" in open(p).read() for p in kernels), len(kernels))
 """
