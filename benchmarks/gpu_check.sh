@@ -68,9 +68,12 @@ step() {
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || echo "no nvidia-smi"
   # kornia (and kornia_rs) from the carried wheels, where this Python lacks them
   if ! python3 -c "import kornia" 2>/dev/null; then
-    if ls .whl/*.whl >/dev/null 2>&1; then
+    tag=$(python3 -c 'import sys; print(f"cp{sys.version_info[0]}{sys.version_info[1]}")')
+    if ls .whl/kornia-*.whl .whl/kornia_rs-*-"$tag"-*.whl >/dev/null 2>&1; then
       python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/texrelief-site \
-          .whl/*.whl && export PYTHONPATH="/tmp/texrelief-site${PYTHONPATH:+:$PYTHONPATH}"
+          .whl/kornia-*.whl .whl/kornia_rs-*-"$tag"-*.whl && export PYTHONPATH="/tmp/texrelief-site${PYTHONPATH:+:$PYTHONPATH}"
+    elif ls .whl/*.whl >/dev/null 2>&1; then
+      echo "the carried wheels have no kornia_rs for this Python ($tag): GPU_PYTHONS=<its version> bash benchmarks/gpu_wheels.sh"
     else
       echo "kornia is missing and no wheels were carried: run bash benchmarks/gpu_wheels.sh here, then carry .whl"
     fi
