@@ -851,3 +851,23 @@ def test_view_height_scales_are_checked_and_kept_to_unstreamed_grids():
                                              r"\(a streamed grid\)"):  # (2 x 4096^2 heights)
         render(replace(scene, grid=4095), cams, view_height_scales=[0.1, 0.2])
     assert torch.equal(render(scene, cams, view_height_scales=torch.tensor([0.2, 0.2])).rgb, render(scene, cams).rgb)
+
+
+@pytest.mark.parametrize("mode", ["none", "occlusion", "relief"])
+def test_renders_under_deterministic_algorithms_as_without(device, mode):
+    """``torch.use_deterministic_algorithms(True)``, as training scripts set it: every op of a render
+    (parallax, self-shadowing, supersampling, mipmaps) has a deterministic form on ``device`` (torch
+    raises for one that has none) and the images are those of a render without it."""
+    from texrelief import Shadows
+    cams = Cameras.orbit(3, width=40, height=32, device=device)
+    scene = Scene(material=Material.preset("stones", size=64, device=device), grid=16, samples=2,
+                  filtering="trilinear", parallax=Parallax(mode=mode, layers=8), shadows=Shadows(enabled=True))
+    want = render(scene, cams)
+    was, warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        got = render(scene, cams)
+    finally:
+        torch.use_deterministic_algorithms(was, warn_only=warn)
+    for f in ("rgb", "mask", "depth", "normal", "uv"):
+        assert torch.equal(getattr(got, f), getattr(want, f)), f
