@@ -6,9 +6,9 @@ where one does not).
     python benchmarks/chunk_sizes.py                                 # CPU, 16 views
     python benchmarks/chunk_sizes.py --device cuda --views 256       # (benchmarks/gpu_check.sh)
 
-Variants: the rasterizer's candidate chunk (raster.CANDIDATE_CHUNK, the (triangle, pixel) pairs
-one dense call tests) 4x; its triangle blocks (raster._triangles_per_block) 2x; the views' chunks
-(render.PIXELS_PER_CHUNK_CUDA, or PIXELS_PER_CHUNK on a CPU) 2x; all three. On CUDA every call of
+Variants: the rasterizer's candidate chunk (raster.CANDIDATE_CHUNK / CANDIDATE_CHUNK_CUDA, the
+(triangle, pixel) pairs one dense call tests) 4x; its triangle blocks (raster._triangles_per_block)
+2x; the views' chunks (render.PIXELS_PER_CHUNK_CUDA, or PIXELS_PER_CHUNK on a CPU) 2x; all three. On CUDA every call of
 the rasterizer is a few dozen kernels whatever its size, so fewer, larger ones may pay: at 256
 views a call the default scene is ~29,300 ATen operations with the defaults, ~23,500 with 4x
 candidates (counted on tests/fake_cuda.py's emulated GPU; the other counts in the closing note of
@@ -34,18 +34,18 @@ render_mod = sys.modules["texrelief.render"]  # (texrelief.render, the attribute
 @contextlib.contextmanager
 def patched(candidates: int = 1, blocks: int = 1, chunks: int = 1):
     """The render's sizes times these factors, restored after."""
-    saved = (raster._draw_classes.__defaults__, raster._triangles_per_block, render_mod._triangles_per_block,
-             render_mod.PIXELS_PER_CHUNK, render_mod.PIXELS_PER_CHUNK_CUDA)
+    saved = (raster.CANDIDATE_CHUNK, raster.CANDIDATE_CHUNK_CUDA, raster._triangles_per_block,
+             render_mod._triangles_per_block, render_mod.PIXELS_PER_CHUNK, render_mod.PIXELS_PER_CHUNK_CUDA)
     tpb = raster._triangles_per_block
     try:
-        raster._draw_classes.__defaults__ = (raster.CANDIDATE_CHUNK * candidates,)
+        raster.CANDIDATE_CHUNK, raster.CANDIDATE_CHUNK_CUDA = saved[0] * candidates, saved[1] * candidates
         raster._triangles_per_block = render_mod._triangles_per_block = lambda d: tpb(d) * blocks
-        render_mod.PIXELS_PER_CHUNK = saved[3] * chunks
-        render_mod.PIXELS_PER_CHUNK_CUDA = saved[4] * chunks
+        render_mod.PIXELS_PER_CHUNK = saved[4] * chunks
+        render_mod.PIXELS_PER_CHUNK_CUDA = saved[5] * chunks
         yield
     finally:
-        (raster._draw_classes.__defaults__, raster._triangles_per_block, render_mod._triangles_per_block,
-         render_mod.PIXELS_PER_CHUNK, render_mod.PIXELS_PER_CHUNK_CUDA) = saved
+        (raster.CANDIDATE_CHUNK, raster.CANDIDATE_CHUNK_CUDA, raster._triangles_per_block,
+         render_mod._triangles_per_block, render_mod.PIXELS_PER_CHUNK, render_mod.PIXELS_PER_CHUNK_CUDA) = saved
 
 
 VARIANTS = {"defaults": {}, "candidates x4": {"candidates": 4}, "triangle blocks x2": {"blocks": 2},

@@ -34,8 +34,17 @@ from .cameras import NEAR, Cameras, pixel_centre_ndc
 from .grid import Heightfield, lattice_block, lattice_clip_planar
 
 EMPTY = torch.iinfo(torch.int64).max
-#: candidate (triangle, pixel) pairs processed at once
+#: candidate (triangle, pixel) pairs processed at once (on a CPU: a dense call's working set in cache)
 CANDIDATE_CHUNK = 1 << 18
+#: the same on CUDA, where every dense call is a few dozen kernels whatever its size: 4x fewer
+#: calls for classes of many candidates cut a 256-view call's ATen operations from 29,300 to
+#: 23,500 (counted on tests/fake_cuda.py's emulated GPU), not yet timed on a GPU
+#: (``benchmarks/chunk_sizes.py --device cuda``, a step of ``benchmarks/gpu_check.sh``)
+CANDIDATE_CHUNK_CUDA = 1 << 18
+
+
+def _candidate_chunk(device) -> int:
+    return CANDIDATE_CHUNK if torch.device(device).type == "cpu" else CANDIDATE_CHUNK_CUDA
 
 
 @dataclass(frozen=True)
@@ -794,7 +803,7 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
     for p0 in range(0, boxed, triangles_per_block):
         part = order[p0:min(p0 + triangles_per_block, boxed)]
         rec, irec = _setup_sorted(corners_from, part, q, n, nrows, r0, h, w, vmaj is not None)[:2]
-        _draw_classes(rec, irec, counts, p0, h, w, zbuf)
+        _draw_classes(rec, irec, counts, p0, h, w, zbuf, _candidate_chunk(zbuf.device))
     if ncross:  # rare: their boxes come from the part in front of the near plane
         corners, view, tid = _sorted_corners(order[boxed:kept], q, n, nrows, r0)
         _rasterize_records(*(src[:_SETUP_ROWS].index_select(1, c) for c in corners), view, tid, h, w, zbuf)
