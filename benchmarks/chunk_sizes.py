@@ -8,11 +8,12 @@ where one does not).
 
 Variants: the rasterizer's candidate chunk (raster.CANDIDATE_CHUNK / CANDIDATE_CHUNK_CUDA, the
 (triangle, pixel) pairs one dense call tests) 4x; its triangle blocks (raster._triangles_per_block)
-2x; the views' chunks (render.PIXELS_PER_CHUNK_CUDA, or PIXELS_PER_CHUNK on a CPU) 2x; all three. On CUDA every call of
-the rasterizer is a few dozen kernels whatever its size, so fewer, larger ones may pay: at 256
-views a call the default scene is ~29,300 ATen operations with the defaults, ~23,500 with 4x
-candidates (counted on tests/fake_cuda.py's emulated GPU; the other counts in the closing note of
-the session that wrote this). On a CPU the defaults keep a call's working set in cache.
+2x; the views' chunks (render.PIXELS_PER_CHUNK_CUDA, or PIXELS_PER_CHUNK on a CPU) 2x; all three.
+On CUDA every call of the rasterizer is a few dozen kernels whatever its size, so fewer, larger
+ones may pay: a 256-view call of the default scene is 29,298 ATen operations with the defaults,
+23,450 / 22,468 / 24,927 with each variant and 14,401 with all three (counted on
+tests/fake_cuda.py's emulated GPU). On a CPU the defaults keep a call's working set in cache (16
+views, two threads: x1.006, x1.000, x1.315, x1.325).
 """
 import argparse
 import contextlib

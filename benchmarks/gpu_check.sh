@@ -14,9 +14,9 @@
 # (default 540, under the tool's 600 per call, so that the log ends with its summary): views/s of
 # the standard cases eager (targets 1-3), 256 views a call (target 7's batch), one view a call
 # against 32 (target 6), the core tests on CUDA, the chunk sizes (A/B, benchmarks/chunk_sizes.py),
-# then the same compiled (first compilation included in its cap),
-# last this machine's 16 CPU cores compiled with and without Inductor's cpp.dynamic_threads. Everything goes to ${OUT:-.}/gpu_check.log as it runs. A step cut by its cap
-# says so and the next one runs.
+# then the same compiled (first compilation included in its cap), last this machine's 16 CPU cores
+# compiled with and without Inductor's cpp.dynamic_threads. Everything goes to
+# ${OUT:-.}/gpu_check.log as it runs. A step cut by its cap says so and the next one runs.
 #
 #     bash benchmarks/gpu_check.sh --dry-run   # here: every step on the CPU, quick cases, tests
 #                                              # collected only: checks this script, not the GPU
@@ -27,6 +27,7 @@ LOG="${OUT:-.}/gpu_check.log"
 DEV=cuda
 QUICK=()
 ROUNDS=10
+CHUNK_VIEWS=256
 TESTS=(-q -rfE --maxfail=20 -p no:cacheprovider)
 if [ "${1:-}" = "--dry-run" ]; then
   DEV=cpu
@@ -98,8 +99,8 @@ if '$DEV' == 'cuda': print(torch.cuda.get_device_name(0), torch.cuda.get_device_
       tests/test_lazy_heights.py --device "$DEV"
   # the sizes a render is cut into, on the GPU: larger ones issue fewer kernels (at 256 views, all
   # three larger: 14,400 ATen operations against 29,300, counted on tests/fake_cuda.py's GPU)
-  step "chunk sizes A/B, 256 views" 60 python3 benchmarks/chunk_sizes.py --device "$DEV" \
-      --views "${CHUNK_VIEWS:-256}" --rounds "$((ROUNDS > 5 ? 5 : ROUNDS))"
+  step "chunk sizes A/B, $CHUNK_VIEWS views" 60 python3 benchmarks/chunk_sizes.py --device "$DEV" \
+      --views "$CHUNK_VIEWS" --rounds "$((ROUNDS > 5 ? 5 : ROUNDS))"
   step "compiled, 256 views a call (target 7; compiles first)" 150 "${B[@]}" --compile --case default --case image --views 256
   step "compiled, standard cases" 120 "${B[@]}" --compile
   C=(python3 -m texrelief bench --compile --rounds "$ROUNDS" "${QUICK[@]}" --case default --case image)

@@ -127,10 +127,7 @@ class _Functions(TorchFunctionMode):
                 elif isinstance(x, FakeCuda):  # .to(other): its device
                     x, wrap = x.elem, True
                 rest.append(x)
-            if wrap and isinstance(args[0], FakeCuda):
-                args = (args[0].elem, *rest)
-            else:
-                args = (args[0], *rest)
+            args = (args[0].elem if wrap and isinstance(args[0], FakeCuda) else args[0], *rest)
         leaves = [x for x in tree_leaves((args, kwargs)) if isinstance(x, torch.Tensor)]
         if func in (torch.Tensor.__getitem__, torch.Tensor.__setitem__) and any(isinstance(x, FakeCuda) for x in leaves):
             if func is torch.Tensor.__setitem__ and isinstance(args[2], torch.Tensor):

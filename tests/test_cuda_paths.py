@@ -5,6 +5,7 @@ refuse in the first operation mixing them), the results on it, and the same imag
 A real GPU runs the suite with ``--device cuda`` (benchmarks/gpu_check.sh)."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 
@@ -18,7 +19,6 @@ if torch.cuda.is_available():
 fake_cuda = pytest.importorskip("fake_cuda", reason="the emulated CUDA device needs torch's dispatch hooks")
 from fake_cuda import FakeCuda, Mismatch, syncs  # noqa: E402
 
-CPU = torch.device("cpu")
 FIELDS = ("rgb", "mask", "depth", "position", "normal", "uv", "albedo", "ao")
 
 
@@ -93,7 +93,8 @@ def test_per_view_lights_and_height_scales_and_a_batched_material_on_the_emulate
     mat = Material.from_tensors(albedo=torch.cat([bricks.albedo, bricks.albedo.flip(-1)]),
                                 height=torch.cat([bricks.height, bricks.height.flip(-2)]))
     cams = Cameras.orbit(2, width=24, height=24)
-    lights = [[Light(type="directional", direction=(0.3, -1.0, 0.2))], [Light(type="directional", direction=(-0.4, -1.0, 0.1))]]
+    lights = [[Light(type="directional", direction=(0.3, -1.0, 0.2))],
+              [Light(type="directional", direction=(-0.4, -1.0, 0.1))]]
     scene = Scene(material=mat, grid=8, parallax=Parallax(mode="occlusion", layers=8), shadows=Shadows(enabled=True))
     kw = {"view_lights": lights, "view_height_scales": [0.1, 0.25]}
     want = render(scene, cams, **kw)
@@ -104,13 +105,11 @@ def test_per_view_lights_and_height_scales_and_a_batched_material_on_the_emulate
 
 def test_a_streamed_grid_on_the_emulated_gpu(monkeypatch):
     """A displaced grid past LAZY_VERTICES (its heights not stored, drawn in bands) on 'CUDA'."""
-    grid = importlib.import_module("texrelief.grid")
     scene = Scene(material=Material.preset("stones", size=32), grid=40)
     cams = Cameras.orbit(2, width=32, height=24)
     want = render(scene, cams)
     rm = importlib.import_module("texrelief.render")
-    monkeypatch.setattr(grid, "LAZY_VERTICES", 100)
-    monkeypatch.setattr(rm, "LAZY_VERTICES", 100, raising=False)
+    monkeypatch.setattr(rm, "LAZY_VERTICES", 100)  # (render's name decides, as in test_lazy_heights)
     assert rm.lazy_heights(scene)
     with fake_cuda.fake_cuda():
         got = render(scene, cams, device="cuda")
@@ -146,14 +145,11 @@ def test_the_commands_on_the_emulated_gpu_write_the_cpu_files(tmp_path):
     from texrelief.cli import main
     runs = {"render": ["render", "--out", "{}/r"], "generate": ["generate", "--out", "{}/g", "--count", "6",
                                                                "--shard-size", "3", "--quiet"]}
-    for where, extra in (("cpu", []), ("gpu", ["--device", "cuda"])):
+    for where, extra, emulated in (("cpu", [], contextlib.nullcontext),
+                                   ("gpu", ["--device", "cuda"], fake_cuda.fake_cuda)):
         for argv in runs.values():
-            args = [a.format(tmp_path / where) for a in argv] + extra
-            if where == "gpu":
-                with fake_cuda.fake_cuda():
-                    assert main(args) == 0
-            else:
-                assert main(args) == 0
+            with emulated():
+                assert main([a.format(tmp_path / where) for a in argv] + extra) == 0
     cpu_files = sorted(p.relative_to(tmp_path / "cpu") for p in (tmp_path / "cpu").rglob("*") if p.is_file())
     gpu_files = sorted(p.relative_to(tmp_path / "gpu") for p in (tmp_path / "gpu").rglob("*") if p.is_file())
     assert cpu_files == gpu_files and any(p.suffix == ".tar" for p in cpu_files) \
