@@ -97,8 +97,9 @@ if '$DEV' == 'cuda': print(torch.cuda.get_device_name(0), torch.cuda.get_device_
   step "core tests on $DEV" 150 python3 -m pytest "${TESTS[@]}" -k "not compiled" tests/test_render.py \
       tests/test_raster.py tests/test_against_reference.py tests/test_antialias.py tests/test_beyond.py \
       tests/test_lazy_heights.py --device "$DEV"
-  # the sizes a render is cut into, on the GPU: larger ones issue fewer kernels (at 256 views, all
-  # three larger: 14,400 ATen operations against 29,300, counted on tests/fake_cuda.py's GPU)
+  # the sizes a render is cut into, on the GPU: the defaults (2026-12-25, sized for fewer launches:
+  # a 256-view call 1,836 kernels, counted on tests/fake_cuda.py's GPU) against those before (14,026)
+  # and against a quarter of the views' chunks, the candidate chunk, the folding threshold
   step "chunk sizes A/B, $CHUNK_VIEWS views" 60 python3 benchmarks/chunk_sizes.py --device "$DEV" \
       --views "$CHUNK_VIEWS" --rounds "$((ROUNDS > 5 ? 5 : ROUNDS))"
   step "compiled, 256 views a call (target 7; compiles first)" 150 "${B[@]}" --compile --case default --case image --views 256

@@ -10,7 +10,9 @@ sizes, memory queries, synchronisations and device handling) run in CI and a ten
 wrong device fails there, not on a GPU lent for minutes. What it cannot check: CUDA's own kernels
 (their rounding, TF32), streams, autograd on the device (not emulated), speed.
 
-``syncs`` counts the operations that make a GPU wait for the host (``item``, ``nonzero``, ...).
+``syncs`` counts the operations that make a GPU wait for the host (``item``, ``nonzero``, ...),
+``kernels`` those that would launch work on it (every ATen operation but views, aliases and scalar
+reads: on a GPU each costs a few microseconds of launch, which bounds a call's views per second).
 
 Built on torch's tensor-subclass and dispatch-mode hooks (``_make_wrapper_subclass``,
 ``TorchDispatchMode``, ``TorchFunctionMode``), as torch's own FakeTensor is.
@@ -30,6 +32,10 @@ CUDA = torch.device("cuda", 0)
 SYNC_OPS = {"_local_scalar_dense", "nonzero", "masked_select", "unique", "_unique2", "unique_consecutive",
             "equal", "is_nonzero"}
 syncs: dict = {}
+#: operations that would launch a kernel, by name: reset by :func:`fake_cuda`
+kernels: dict = {}
+#: operations that launch nothing: views and aliases (``func.is_view`` covers the rest), scalar reads
+_NO_KERNEL = {"detach", "alias", "lift_fresh", "_local_scalar_dense"}
 
 
 class Mismatch(RuntimeError):
@@ -83,6 +89,8 @@ def _run(func, args, kwargs):
     name = func.overloadpacket.__name__
     if name in SYNC_OPS:
         syncs[name] = syncs.get(name, 0) + 1
+    if not (func.is_view or name in _NO_KERNEL):
+        kernels[name] = kernels.get(name, 0) + 1
     leaves = [x for x in tree_leaves((args, kwargs)) if isinstance(x, torch.Tensor)]
     on_gpu = any(isinstance(x, FakeCuda) for x in leaves)
     if on_gpu and name not in ("copy_", "_to_copy", "set_", "lift_fresh", "lift_fresh_copy"):
@@ -177,6 +185,7 @@ def fake_cuda(free: int = 40 << 30, total: int = 80 << 30):
     if torch.cuda.is_available():
         raise RuntimeError("fake_cuda: this machine has a CUDA device; use it instead")
     syncs.clear()
+    kernels.clear()
     _forget_cuda_caches()
     patches = {"is_available": lambda: True, "synchronize": lambda *a, **k: None,
                "mem_get_info": lambda *a, **k: (free, total), "memory_reserved": lambda *a, **k: 0,

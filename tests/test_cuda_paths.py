@@ -160,3 +160,54 @@ def test_the_commands_on_the_emulated_gpu_write_the_cpu_files(tmp_path):
             assert b'"device": "cpu"' in want and b'"device": "cpu"' not in got, p
             got = got.replace(b'"device": "cuda"', b'"device": "cpu"')
         assert got == want, p
+
+
+@pytest.mark.parametrize("pixels", [1 << 12, 1 << 20, 1 << 24])
+def test_rare_classes_fold_at_the_cuda_thresholds(pixels):
+    """On CUDA a dense class is rare below 1/32 of the z-buffer's pixels, between the CPU's
+    threshold and raster.MIN_DENSE_CANDIDATES_CUDA (its budget past 4x: twice that): the folding
+    of random class sizes around that threshold, on the device, against the rule spelled out."""
+    from test_raster import _merge_rare_plainly
+
+    from texrelief import raster
+    least = min(raster.MIN_DENSE_CANDIDATES_CUDA, max(raster.MIN_DENSE_CANDIDATES, pixels // 32))
+    assert (least > raster.MIN_DENSE_CANDIDATES) == (pixels > 32 * raster.MIN_DENSE_CANDIDATES)
+    for seed in range(8):
+        g = torch.Generator().manual_seed(seed)
+        counts = [0] * (raster._DROPPED + 1)
+        for c in torch.randperm(raster._LARGE, generator=g)[:20].tolist():  # about half of them rare
+            counts[c] = 1 + int(torch.randint(0, 2 * least, (), generator=g)) // raster._CLASS_AREA[c]
+        counts[raster._LARGE] = int(torch.randint(0, 3, (), generator=g)) * (seed % 2)
+        counts[raster._CROSS] = seed % 3
+        order = torch.randperm(sum(counts[:raster._DROPPED]), generator=g)
+        want, want_new = _merge_rare_plainly(order, counts, least, 2 * least)
+        with fake_cuda.fake_cuda():
+            got, new = raster._merge_rare(order.cuda(), list(counts), pixels)
+            assert got.device.type == "cuda"
+            got = _cpu(got)
+        assert got.tolist() == want and new == want_new
+        if pixels == 1 << 24:  # (the case folds classes the CPU's threshold would draw alone)
+            cpu_new = _merge_rare_plainly(order, counts)[1]
+            assert sum(n > 0 for n in new) <= sum(n > 0 for n in cpu_new)
+
+
+def test_a_cuda_call_launches_as_many_kernels_for_128_views_as_for_16():
+    """On CUDA a render is one chunk up to 2**24 pixels, and its rasterizer's calls grow in size,
+    not in number, with the views: 128 views of the default scene launch no more kernels than 16
+    (each kernel is a few microseconds of launch on a GPU, which would bound its views per second;
+    with 64-view chunks, B per-view copies and classes drawn apart, 128 views launched 3.9x the
+    kernels of 16). The 128 views are the CPU's images bit for bit."""
+    from texrelief.bench import standard_views
+    scene = Scene(material=Material.preset("stones"))
+    launched = {}
+    for n in (16, 128):
+        with fake_cuda.fake_cuda():
+            cams = standard_views(n, 256, "cuda")
+            render(Scene(material=Material.preset("stones", size=16)), cams)  # (first-call caches)
+            fake_cuda.kernels.clear()
+            got = render(scene, cams, device="cuda")
+            launched[n] = sum(fake_cuda.kernels.values())
+    assert launched[128] <= 1.1 * launched[16], launched
+    want = render(scene, standard_views(128, 256))
+    for f in ("rgb", "mask", "depth"):
+        assert torch.equal(_cpu(getattr(got, f)), getattr(want, f)), f

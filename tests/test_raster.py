@@ -696,9 +696,12 @@ def test_rare_classes_take_a_roomier_block_only_to_spare_the_pixel_by_pixel_call
     assert new[_LARGE] == over and new[shared] == 59 and new[host] == 1000
 
 
-def _merge_rare_plainly(order, counts):
-    """:func:`texrelief.raster._merge_rare`'s rule spelled out, class by class (the reference)."""
+def _merge_rare_plainly(order, counts, least=None, roomy_budget=None):
+    """:func:`texrelief.raster._merge_rare`'s rule spelled out, class by class (the reference), with
+    the CPU's thresholds (or ``least`` candidates and a budget of ``roomy_budget``)."""
     from texrelief.raster import _CLASS_AREA, _CROSS, _LARGE, _LEVELS, MIN_DENSE_CANDIDATES, ROOMY_FOLD_CANDIDATES
+    least = MIN_DENSE_CANDIDATES if least is None else least
+    roomy_budget = ROOMY_FOLD_CANDIDATES if roomy_budget is None else roomy_budget
     top = len(_LEVELS)
 
     def contains(t, c):  # t's blocks contain c's boxes
@@ -707,11 +710,11 @@ def _merge_rare_plainly(order, counts):
     def holds(t, c):  # ... at most 4x the candidates
         return contains(t, c) and _CLASS_AREA[t] <= 4 * _CLASS_AREA[c]
     dense = [c for c in range(_LARGE) if counts[c]]
-    rare = [c for c in dense if counts[c] * _CLASS_AREA[c] < MIN_DENSE_CANDIDATES]
+    rare = [c for c in dense if counts[c] * _CLASS_AREA[c] < least]
     hosts = [c for c in dense if c not in rare]
     target = {c: c for c in range(_LARGE + 1)}
     # past 4x only where no box is drawn pixel by pixel, within a budget of candidates, in class order
-    budget = [ROOMY_FOLD_CANDIDATES if counts[_LARGE] == 0 else 0]
+    budget = [roomy_budget if counts[_LARGE] == 0 else 0]
 
     def roomy(c, t):
         if counts[c] * _CLASS_AREA[t] > budget[0]:

@@ -123,11 +123,15 @@ class GBuffer:
                        tri_id=img("tri_id", s.tri_id, -1), bary=img("bary", s.bary))
 
 
-def per_pixel(table: torch.Tensor, counts: list) -> torch.Tensor:
+def per_pixel(table: torch.Tensor, counts: list, view: torch.Tensor | None = None) -> torch.Tensor:
     """``table (B, C)`` repeated over each view's pixels: ``(N, C)``, a view of planar storage.
 
-    The drawn pixels are sorted by view, so this is B contiguous runs (no per-pixel gather).
+    The drawn pixels are sorted by view, so on a CPU this is B contiguous runs (no per-pixel
+    gather). Off the CPU, given ``view (N,)`` (each pixel's view), it is one gather instead: B
+    copies are B kernels, each a few microseconds of launch (a 256-view call made 1,536 of them).
     """
+    if view is not None and table.device.type != "cpu":
+        return table.t().index_select(1, view).t()
     runs = [table[i, :, None].expand(-1, k) for i, k in enumerate(counts) if k]
     return (torch.cat(runs, 1) if runs else table.new_zeros(table.shape[1], 0)).t()
 
@@ -172,7 +176,7 @@ def grid_surface(hf: Heightfield, vnormals: torch.Tensor | None, cams, zbuf: tor
         # every pixel (12 floats a pixel)
         pv = per_view[drawn_views[0], :, None].expand(-1, index.numel())
     else:
-        pv = per_pixel(per_view, counts).t()
+        pv = per_pixel(per_view, counts, view).t()
     vn = None if vnormals is None else vnormals.reshape(-1, 3)
     dx, dy = cams.pixel_offset
     # the two halves of the keys: triangle id and the rasterizer's depth bits

@@ -36,15 +36,27 @@ from .grid import Heightfield, lattice_block, lattice_clip_planar
 EMPTY = torch.iinfo(torch.int64).max
 #: candidate (triangle, pixel) pairs processed at once (on a CPU: a dense call's working set in cache)
 CANDIDATE_CHUNK = 1 << 18
-#: the same on CUDA, where every dense call is a few dozen kernels whatever its size: 4x fewer
-#: calls for classes of many candidates cut a 256-view call's ATen operations from 29,300 to
-#: 23,500 (counted on tests/fake_cuda.py's emulated GPU), not yet timed on a GPU
-#: (``benchmarks/chunk_sizes.py --device cuda``, a step of ``benchmarks/gpu_check.sh``)
-CANDIDATE_CHUNK_CUDA = 1 << 18
+#: the most on CUDA, where every dense call is 33 kernels whatever its size (a few microseconds
+#: of launch each, more than the GPU spends on 2**18 candidates), and no more than half the
+#: z-buffer's pixels (a dense call's working set, ~64 bytes a candidate, stays within the chunk's
+#: share of the memory estimate, ``render._WORK_FLOATS``): a 256-view chunk of the default scene
+#: tests 2**22 at once. See :data:`MIN_DENSE_CANDIDATES_CUDA` for the counts of kernels
+CANDIDATE_CHUNK_CUDA = 1 << 22
+#: on CUDA, the most candidates of the boxes enumerated pixel by pixel (:func:`_rasterize_large`)
+#: at once, and no more than 1/8 of the z-buffer's pixels: those gather their triangle's records,
+#: ~150 bytes a candidate (64 views of the default scene, with 2**22 candidates a call and rare
+#: classes folded below 2**20: a peak of 3.2x the returned buffers without this bound, 1.8x with it)
+LARGE_CANDIDATE_CHUNK_CUDA = 1 << 20
 
 
-def _candidate_chunk(device) -> int:
-    return CANDIDATE_CHUNK if torch.device(device).type == "cpu" else CANDIDATE_CHUNK_CUDA
+def _candidate_chunk(zbuf: torch.Tensor, large: bool = False) -> int:
+    """Candidates one dense call of ``zbuf``'s render tests (:data:`CANDIDATE_CHUNK`, or on CUDA
+    up to :data:`CANDIDATE_CHUNK_CUDA`), or with ``large`` one call of :func:`_rasterize_large`."""
+    if zbuf.device.type == "cpu":
+        return CANDIDATE_CHUNK
+    if large:
+        return min(LARGE_CANDIDATE_CHUNK_CUDA, max(CANDIDATE_CHUNK, zbuf.numel() // 8))
+    return min(CANDIDATE_CHUNK_CUDA, max(CANDIDATE_CHUNK, zbuf.numel() // 2))
 
 
 @dataclass(frozen=True)
@@ -236,6 +248,29 @@ MIN_DENSE_CANDIDATES = 1 << 13
 #: where that leaves no box to draw pixel by pixel (whose call costs ~0.35 ms of fixed overhead
 #: eager, the time of ~18,000 dense candidates)
 ROOMY_FOLD_CANDIDATES = 2 * MIN_DENSE_CANDIDATES
+#: the most on CUDA (see :func:`_fold_thresholds`), where a dense call's 33 kernels cost
+#: ~0.2 ms of launches, the time the GPU takes for tens of millions of candidates: rarer, a class is
+#: drawn with a roomier one. A 256-view call of the default scene (2**24 pixels, one chunk): 28
+#: dense calls at 1.23x the candidates, not 332 (with the sizes of 2026-12-23: chunks of 2**22
+#: pixels, blocks of 2**20 triangles, 2**18 candidates a call, this threshold 2**13). Kernels of
+#: that call, counted on tests/fake_cuda.py's emulated GPU: 1,836, not 14,026 (ATen operations,
+#: views included: 3,398, not 29,201); of the 1000x1000 grid, 4 views at 512x512: 2,385 operations,
+#: not 4,085. Not yet timed on a GPU (``benchmarks/chunk_sizes.py --device cuda``, a step of
+#: ``benchmarks/gpu_check.sh``, times these sizes against those before)
+MIN_DENSE_CANDIDATES_CUDA = 1 << 19
+
+
+def _fold_thresholds(device, pixels: int | None = None) -> tuple:
+    """:func:`_merge_rare`'s ``(rare below, roomy budget)`` on ``device``: :data:`MIN_DENSE_CANDIDATES`
+    and :data:`ROOMY_FOLD_CANDIDATES` on a CPU; elsewhere a z-buffer of ``pixels`` (views x H x W)
+    takes up to :data:`MIN_DENSE_CANDIDATES_CUDA`, 1/32 of its pixels (a small call folds no more
+    candidates than it has room for: 16 views of the default scene peaked at 4x their returned
+    buffers with the whole threshold), and a budget of twice that."""
+    if torch.device(device).type == "cpu":
+        return MIN_DENSE_CANDIDATES, ROOMY_FOLD_CANDIDATES
+    least = MIN_DENSE_CANDIDATES_CUDA if pixels is None else \
+        min(MIN_DENSE_CANDIDATES_CUDA, max(MIN_DENSE_CANDIDATES, pixels // 32))
+    return least, 2 * least
 
 # rows of the per-triangle record: edge functions e0, e1, e2 and their sum S, each
 # a * x + (b * y + c) in NDC (sign-normalised: covered <=> every e_k > thr_k and S > 0), then
@@ -364,7 +399,7 @@ def _classify(nr, nc, ok):
 
 
 def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_offset: int = 0,
-                   candidate_chunk: int = CANDIDATE_CHUNK) -> None:
+                   candidate_chunk: int | None = None) -> None:
     """Rasterize triangles into ``zbuf`` in place.
 
     Args:
@@ -372,6 +407,7 @@ def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_off
         h, w: image size.
         zbuf: ``(B * H * W,)`` int64 from :func:`new_zbuffer`.
         id_offset: triangle ``t`` of this call is recorded as ``id_offset + t``.
+        candidate_chunk: (triangle, pixel) pairs tested at once (default: see :func:`_candidate_chunk`).
     """
     b, t = tri.shape[:2]
     k = torch.arange(b * t, device=tri.device)
@@ -380,7 +416,7 @@ def rasterize_clip(tri: torch.Tensor, h: int, w: int, zbuf: torch.Tensor, id_off
 
 
 def rasterize_triangles(tri: torch.Tensor, view: torch.Tensor, tid: torch.Tensor, h: int, w: int,
-                        zbuf: torch.Tensor, candidate_chunk: int = CANDIDATE_CHUNK) -> None:
+                        zbuf: torch.Tensor, candidate_chunk: int | None = None) -> None:
     """Rasterize ``tri (K, 3, 3)`` clip-space (x, y, w) triangles of views ``view (K,)`` into ``zbuf``.
 
     ``tid (K,)`` is the id recorded for each.
@@ -393,7 +429,7 @@ def rasterize_triangles(tri: torch.Tensor, view: torch.Tensor, tid: torch.Tensor
 
 
 def _rasterize_records(r0, r1, r2, view, tid, h: int, w: int, zbuf: torch.Tensor,
-                       candidate_chunk: int = CANDIDATE_CHUNK) -> None:
+                       candidate_chunk: int | None = None) -> None:
     """Rasterize the triangles with corner vertex records ``r0, r1, r2 (7, K)``.
 
     Small triangles (the common case) are tested as dense blocks of candidate pixels, grouped
@@ -419,7 +455,7 @@ def _rasterize_records(r0, r1, r2, view, tid, h: int, w: int, zbuf: torch.Tensor
     if kept == 0:
         return
     # classes contiguous, dropped ones cut
-    order, counts = _merge_rare(_class_order(cls)[:kept], counts)
+    order, counts = _merge_rare(_class_order(cls)[:kept], counts, zbuf.numel())
     rec, irec = rec.index_select(1, order), irec.index_select(1, order)  # (3x faster than rec[:, order])
     _draw_classes(rec, irec, counts, 0, h, w, zbuf, candidate_chunk)
 
@@ -443,9 +479,10 @@ def _class_order(cls: torch.Tensor) -> torch.Tensor:
     return torch.argsort(cls, stable=True)
 
 
-def _merge_rare(order: torch.Tensor, counts: list):
-    """Fold the dense classes with fewer than :data:`MIN_DENSE_CANDIDATES` candidates into
-    others: their per-call overhead would outweigh their tests.
+def _merge_rare(order: torch.Tensor, counts: list, pixels: int | None = None):
+    """Fold the dense classes with fewer than :data:`MIN_DENSE_CANDIDATES` candidates (on CUDA
+    :data:`MIN_DENSE_CANDIDATES_CUDA`, see :func:`_fold_thresholds`) into others: their per-call
+    overhead would outweigh their tests.
 
     ``order`` lists triangles sorted by class (class sizes ``counts``). A class's blocks can test
     any box they contain (a block past a triangle's box tests nothing there). A rare class goes
@@ -455,8 +492,9 @@ def _merge_rare(order: torch.Tensor, counts: list):
     counts: the triangles grouped by the class they are drawn with, groups in class order, and
     within a group by their own class (the crossings ``_CROSS`` last, as they were).
     """
+    least, roomy_budget = _fold_thresholds(order.device, pixels)
     dense = [c for c in range(_LARGE) if counts[c]]
-    rare = [c for c in dense if counts[c] * _CLASS_AREA[c] < MIN_DENSE_CANDIDATES]
+    rare = [c for c in dense if counts[c] * _CLASS_AREA[c] < least]
     if not rare:
         return order, counts
     hosts = set(dense).difference(rare)
@@ -464,7 +502,7 @@ def _merge_rare(order: torch.Tensor, counts: list):
     left = []
     # with no box to draw pixel by pixel, a rare class may also take a roomier block than 4x, while
     # the candidates so added stay within a budget: that spares the pixel-by-pixel call (~90 ops)
-    budget = ROOMY_FOLD_CANDIDATES if not counts[_LARGE] else 0
+    budget = roomy_budget if not counts[_LARGE] else 0
 
     def roomy(c, t):  # whether c may go to t past the 4x bound (and then spend the budget)
         nonlocal budget
@@ -529,10 +567,13 @@ _CONTAINERS_BY_AREA = [sorted((t for t in range(_LARGE) if _contains(t, c)), key
 
 
 def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: torch.Tensor,
-                  candidate_chunk: int = CANDIDATE_CHUNK) -> None:
+                  candidate_chunk: int | None = None) -> None:
     """Test and scatter set-up triangles sorted by class: ``rec, irec`` hold positions
     ``first .. first + K`` of the sorted order whose class sizes are ``counts`` (dense classes,
-    then ``_LARGE``); the classes, or parts of them, in that range are drawn."""
+    then ``_LARGE``); the classes, or parts of them, in that range are drawn, ``candidate_chunk``
+    candidates at a time (default: :func:`_candidate_chunk`)."""
+    large_chunk = candidate_chunk or _candidate_chunk(zbuf, large=True)
+    candidate_chunk = candidate_chunk or _candidate_chunk(zbuf)
     k_all = rec.shape[1]
     start = 0
     box, ids = irec[_R0:], irec[:_R0]
@@ -549,7 +590,7 @@ def _draw_classes(rec, irec, counts: list, first: int, h: int, w: int, zbuf: tor
             continue
         a, b = a - first, b - first
         if c == _LARGE:
-            _rasterize_large(rec[:, a:b], irec[:, a:b], h, w, zbuf, candidate_chunk)
+            _rasterize_large(rec[:, a:b], irec[:, a:b], h, w, zbuf, large_chunk)
             continue
         bw, bh = _LEVELS[c // len(_LEVELS)], _LEVELS[c % len(_LEVELS)]
         per = max(1, candidate_chunk // (bw * bh))
@@ -683,15 +724,20 @@ def _rasterize_large(rec, irec, h: int, w: int, zbuf: torch.Tensor, candidate_ch
 
 
 #: triangles set up at once by :func:`rasterize_grid` on a CPU, per thread (more threads want
-#: more work per op); on CUDA ``1 << 20``. A block's triangles are drawn class
+#: more work per op); on CUDA :data:`TRIANGLES_PER_BLOCK_CUDA`. A block's triangles are drawn class
 #: by class, one call each: 2**17 (4 views of the default scene in one block) against 2**16 made
 #: renders of the default scene 3% (eager) to 7% (compiled) faster; the 1000x1000 grid the same
 TRIANGLES_PER_BLOCK = 1 << 17
+#: the same on CUDA: a 256-view chunk of the default scene (4.9 million triangles) is one block
+#: (each block draws its classes in calls of their own, see :data:`MIN_DENSE_CANDIDATES_CUDA`); a
+#: grid coarse enough not to be pre-tested (:func:`fine_grid`) has under half a triangle a pixel,
+#: so a block's records (~120 bytes a triangle while set up) stay within a chunk's memory estimate
+TRIANGLES_PER_BLOCK_CUDA = 1 << 23
 
 
 def _triangles_per_block(device) -> int:
     if torch.device(device).type != "cpu":
-        return 1 << 20
+        return TRIANGLES_PER_BLOCK_CUDA
     threads = torch.get_num_threads()
     return TRIANGLES_PER_BLOCK * max(1, threads)
 
@@ -793,7 +839,7 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
     with ``vmaj`` (the vertex-major copy of ``vrec``) the set-up gathers the corners from it.
     """
     # classes contiguous (stable: views in order), dropped cut
-    order, counts = _merge_rare(_class_order(cls)[:kept], counts)
+    order, counts = _merge_rare(_class_order(cls)[:kept], counts, zbuf.numel())
     src = vrec.view(_VREC, -1)
     ncross = counts[_CROSS]
     boxed = kept - ncross  # dense and large classes, then the near-plane crossings
@@ -803,7 +849,7 @@ def _draw_block(vrec, q, cls, counts: list, kept: int, r0: int, nrows: int, n: i
     for p0 in range(0, boxed, triangles_per_block):
         part = order[p0:min(p0 + triangles_per_block, boxed)]
         rec, irec = _setup_sorted(corners_from, part, q, n, nrows, r0, h, w, vmaj is not None)[:2]
-        _draw_classes(rec, irec, counts, p0, h, w, zbuf, _candidate_chunk(zbuf.device))
+        _draw_classes(rec, irec, counts, p0, h, w, zbuf)
     if ncross:  # rare: their boxes come from the part in front of the near plane
         corners, view, tid = _sorted_corners(order[boxed:kept], q, n, nrows, r0)
         _rasterize_records(*(src[:_SETUP_ROWS].index_select(1, c) for c in corners), view, tid, h, w, zbuf)

@@ -36,7 +36,11 @@ ANISOTROPY = 8
 #: Eager, such batches now render their one-thread chunks in threads instead (see
 #: :data:`CHUNK_WORKERS_MIN_CHUNKS`): the wider chunks are for compiled renders and gradients
 PIXELS_PER_CHUNK = 1 << 18
-PIXELS_PER_CHUNK_CUDA = 1 << 22
+#: On CUDA, 256 views at 256x256: a chunk's kernels hardly grow with its views (each is a few
+#: microseconds of launch): a 256-view call of the default scene launches 1,836 (14,026 in chunks
+#: of 64 views, 2**22 pixels; see raster.MIN_DENSE_CANDIDATES_CUDA), at a peak of 1.5x its
+#: returned buffers (1.66 GB for 1.10; 1.1x before), both on tests/fake_cuda.py's emulated GPU
+PIXELS_PER_CHUNK_CUDA = 1 << 24
 #: compiled on a CPU, chunks up to this many pixels, still 2 or more per batch: a compiled chunk
 #: holds fewer temporaries (fused), and each pays a fixed cost of Dynamo calls (a 32-layer march,
 #: ~33 a chunk). 16 views of the default scene in chunks of 8 against 4 (AMD machine): x0.98 on one
@@ -719,14 +723,14 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     Returns the per-pixel ``(N, C)`` results and ``keep (N,)`` (False where discarded).
     """
     uv = surf.uv
-    eye = per_pixel(cams.eye.to(uv.dtype), surf.counts)
+    eye = per_pixel(cams.eye.to(uv.dtype), surf.counts, surf.view)
     mode = scene.parallax.mode
     keep = None
     height = PointSampler(_take(prep.height, sl), surf.counts)
     # the height scale: the scene's, or each pixel's view's (N, 1) (the same float each view's own render uses)
     # (strides (1, 1): as the march's subsets of it, so that compiled samples see one layout)
     scale = scene.height_scale if prep.view_scales is None else \
-        per_pixel(prep.view_scales[sl], surf.counts).reshape(-1).unsqueeze(1)
+        per_pixel(prep.view_scales[sl], surf.counts, surf.view).reshape(-1).unsqueeze(1)
     if mode != "none":
         v_t = tangent_view(eye, surf.position)
         uv = parallax_uv(mode, uv, v_t, height, scale=scale, layers=scene.parallax.layers,
@@ -749,7 +753,8 @@ def shade(scene: Scene, prep: _Prepared, cams: Cameras, surf: Surface, sl: slice
     ao = maps.get("ao")
     ph = scene.phong
     if prep.view_lights is not None:  # the lights of each view, their numbers repeated over its pixels
-        lights = [(k, per_pixel(v[sl], surf.counts), per_pixel(c[sl], surf.counts)) for k, v, c in prep.view_lights]
+        lights = [(k, per_pixel(v[sl], surf.counts, surf.view), per_pixel(c[sl], surf.counts, surf.view))
+                  for k, v, c in prep.view_lights]
     else:
         lights = [lt.as_shading() for lt in scene.lights]
     if _compile.enabled() and prep.view_lights is None:
