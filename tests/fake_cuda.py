@@ -166,16 +166,24 @@ class _Ops(TorchDispatchMode):
 
 
 def _forget_cuda_caches() -> None:
-    """Drop texrelief's per-device caches of 'CUDA' (their tensors are emulated ones)."""
-    from texrelief import data, raster
+    """Drop texrelief's per-device caches of 'CUDA' (their tensors are emulated ones): the entries
+    keyed by a CUDA device of every module-level dict of texrelief's modules (so a cache added later
+    is covered without being listed here)."""
+    import sys
 
-    def on_cuda(key) -> bool:
-        parts = key if isinstance(key, tuple) else (key,)
-        return any((isinstance(x, torch.device) and x.type == "cuda") or (isinstance(x, str) and x.startswith("cuda"))
-                   for x in parts)
-    for cache in (raster._BLOCK_OFFSETS, raster._CLASS_TABLES, data._MATERIALS):
-        for key in [k for k in cache if on_cuda(k)]:
-            del cache[key]
+    def on_cuda(key) -> bool:  # a CUDA device, or a device's name within a tuple key (a bare "cuda"
+        # key is a table's, not a cache's)
+        if isinstance(key, torch.device):
+            return key.type == "cuda"
+        return isinstance(key, tuple) and any(
+            (isinstance(x, torch.device) and x.type == "cuda") or (isinstance(x, str) and x.startswith("cuda"))
+            for x in key)
+    for name, module in list(sys.modules.items()):
+        if name != "texrelief" and not name.startswith("texrelief."):
+            continue
+        for cache in [v for k, v in vars(module).items() if isinstance(v, dict) and not k.startswith("__")]:
+            for key in [k for k in cache if on_cuda(k)]:
+                del cache[key]
 
 
 @contextlib.contextmanager
