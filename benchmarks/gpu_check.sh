@@ -14,8 +14,9 @@
 # (default 540, under the tool's 600 per call, so that the log ends with its summary): views/s of
 # the standard cases eager (targets 1-3), 256 views a call (target 7's batch), one view a call
 # against 32 (target 6), the core tests on CUDA, the chunk sizes (A/B, benchmarks/chunk_sizes.py),
-# then the same compiled (first compilation included in its cap), last this machine's 16 CPU cores
-# compiled with and without Inductor's cpp.dynamic_threads. Everything goes to
+# the kernels of a 256-view call and the GPU's time in them (benchmarks/launches.py), then the same
+# compiled (first compilation included in its cap), last this machine's 16 CPU cores compiled with
+# and without Inductor's cpp.dynamic_threads. Everything goes to
 # ${OUT:-.}/gpu_check.log as it runs. A step cut by its cap says so and the next one runs.
 #
 #     bash benchmarks/gpu_check.sh --dry-run   # here: every step on the CPU, quick cases, tests
@@ -101,6 +102,9 @@ if '$DEV' == 'cuda': print(torch.cuda.get_device_name(0), torch.cuda.get_device_
   # a 256-view call 1,836 kernels, counted on tests/fake_cuda.py's GPU) against those before (14,026)
   # and against a quarter of the views' chunks, the candidate chunk, the folding threshold
   step "chunk sizes A/B, $CHUNK_VIEWS views" 60 python3 benchmarks/chunk_sizes.py --device "$DEV" \
+      --views "$CHUNK_VIEWS" --rounds "$((ROUNDS > 5 ? 5 : ROUNDS))"
+  # whether a 256-view call is bound by launches: its kernels and their GPU time against its wall time
+  step "launches of a $CHUNK_VIEWS-view call" 40 python3 benchmarks/launches.py --device "$DEV" \
       --views "$CHUNK_VIEWS" --rounds "$((ROUNDS > 5 ? 5 : ROUNDS))"
   step "compiled, 256 views a call (target 7; compiles first)" 150 "${B[@]}" --compile --case default --case image --views 256
   step "compiled, standard cases" 120 "${B[@]}" --compile
