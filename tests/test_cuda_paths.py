@@ -211,3 +211,22 @@ def test_a_cuda_call_launches_as_many_kernels_for_128_views_as_for_16():
     want = render(scene, standard_views(128, 256))
     for f in ("rgb", "mask", "depth"):
         assert torch.equal(_cpu(getattr(got, f)), getattr(want, f)), f
+
+
+@pytest.mark.parametrize("grid, views, size, distance", [
+    (30, 16, 384, 2.5),  # large triangles: boxes drawn pixel by pixel, in the CUDA large-box chunks
+    (100, 64, 128, 0.45),  # the eye inside the grid's extent: triangles crossing the near plane
+    (200, 64, 128, 2.5),  # a fine grid (pre-tested quads)
+])
+def test_larger_cuda_calls_draw_the_cpu_images(grid, views, size, distance):
+    """Calls large enough for the CUDA sizes to differ from the CPU's (classes folded up to 1/32
+    of the chunk's pixels, pixel-by-pixel boxes in chunks of 1/8 of them, one chunk): every buffer
+    bit for bit the CPU's."""
+    scene = Scene(material=Material.preset("stones"), grid=grid)
+    want = render(scene, Cameras.orbit(views, distance=distance, width=size, height=size))
+    assert int(want.mask.sum()) > views * size * size // 10
+    with fake_cuda.fake_cuda():
+        got = render(scene, Cameras.orbit(views, distance=distance, width=size, height=size, device="cuda"),
+                     device="cuda")
+    for f in FIELDS:
+        assert torch.equal(_cpu(getattr(got, f)), getattr(want, f)), f
