@@ -49,15 +49,15 @@ def patched(candidates: float = 1, blocks: float = 1, chunks: float = 1, fold: f
     try:
         if before:  # the CPU's candidate chunk and folding everywhere, 2**20 triangles and 2**22 pixels on CUDA
             raster._candidate_chunk = lambda zbuf, large=False: raster.CANDIDATE_CHUNK
-            raster._fold_thresholds = lambda device, pixels=None: (raster.MIN_DENSE_CANDIDATES,
-                                                                   raster.ROOMY_FOLD_CANDIDATES)
+            raster._fold_thresholds = lambda device, pixels: (raster.MIN_DENSE_CANDIDATES,
+                                                              raster.ROOMY_FOLD_CANDIDATES)
             raster._triangles_per_block = render_mod._triangles_per_block = \
                 lambda d: tpb(d) if torch.device(d).type == "cpu" else 1 << 20
             render_mod.PIXELS_PER_CHUNK_CUDA = 1 << 22
         else:
             raster._candidate_chunk = lambda zbuf, large=False: max(1, int(cand(zbuf, large) * candidates))
-            raster._fold_thresholds = lambda device, pixels=None: tuple(max(1, int(x * fold))
-                                                                        for x in folds(device, pixels))
+            raster._fold_thresholds = lambda device, pixels: tuple(max(1, int(x * fold))
+                                                                   for x in folds(device, pixels))
             raster._triangles_per_block = render_mod._triangles_per_block = lambda d: max(1, int(tpb(d) * blocks))
             render_mod.PIXELS_PER_CHUNK = max(1, int(saved[4] * chunks))
             render_mod.PIXELS_PER_CHUNK_CUDA = max(1, int(saved[5] * chunks))

@@ -682,7 +682,7 @@ def test_rare_classes_take_a_roomier_block_only_to_spare_the_pixel_by_pixel_call
         counts = [0] * (_DROPPED + 1)
         counts[thin], counts[tall], counts[host], counts[_LARGE] = n_thin, 59, 1000, n_large  # (host: 24,000)
         order = torch.arange(sum(counts[:_DROPPED]))
-        got, new = _merge_rare(order, list(counts))
+        got, new = _merge_rare(order, list(counts), PIXELS)
         want, want_new = _merge_rare_plainly(order, counts)
         assert got.tolist() == want and new == want_new
         return new
@@ -694,6 +694,10 @@ def test_rare_classes_take_a_roomier_block_only_to_spare_the_pixel_by_pixel_call
     assert over * 4 < 8192
     new = folded(over, 0)
     assert new[_LARGE] == over and new[shared] == 59 and new[host] == 1000
+
+
+#: a z-buffer's pixels for the CPU's folding tests (its thresholds do not depend on them)
+PIXELS = 4 * 256 * 256
 
 
 def _merge_rare_plainly(order, counts, least=None, roomy_budget=None):
@@ -769,7 +773,7 @@ def test_rare_classes_fold_as_the_rule_says(seed):
         counts[0], counts[1], counts[8], counts[_CROSS] = 5, 3, 2, 1
     kept = sum(counts[:_DROPPED])
     order = torch.randperm(kept, generator=g)  # any triangle numbers, sorted by class in this order
-    got, new = _merge_rare(order, list(counts))
+    got, new = _merge_rare(order, list(counts), PIXELS)
     want, want_new = _merge_rare_plainly(order, counts)
     assert got.tolist() == want and new == want_new and sum(new) == kept
     if seed == 0:  # (the case is what it says: all drawn with the 2x2 class, crossings last)

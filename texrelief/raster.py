@@ -260,7 +260,7 @@ ROOMY_FOLD_CANDIDATES = 2 * MIN_DENSE_CANDIDATES
 MIN_DENSE_CANDIDATES_CUDA = 1 << 19
 
 
-def _fold_thresholds(device, pixels: int | None = None) -> tuple:
+def _fold_thresholds(device, pixels: int) -> tuple:
     """:func:`_merge_rare`'s ``(rare below, roomy budget)`` on ``device``: :data:`MIN_DENSE_CANDIDATES`
     and :data:`ROOMY_FOLD_CANDIDATES` on a CPU; elsewhere a z-buffer of ``pixels`` (views x H x W)
     takes up to :data:`MIN_DENSE_CANDIDATES_CUDA`, 1/32 of its pixels (a small call folds no more
@@ -268,8 +268,7 @@ def _fold_thresholds(device, pixels: int | None = None) -> tuple:
     buffers with the whole threshold), and a budget of twice that."""
     if torch.device(device).type == "cpu":
         return MIN_DENSE_CANDIDATES, ROOMY_FOLD_CANDIDATES
-    least = MIN_DENSE_CANDIDATES_CUDA if pixels is None else \
-        min(MIN_DENSE_CANDIDATES_CUDA, max(MIN_DENSE_CANDIDATES, pixels // 32))
+    least = min(MIN_DENSE_CANDIDATES_CUDA, max(MIN_DENSE_CANDIDATES, pixels // 32))
     return least, 2 * least
 
 # rows of the per-triangle record: edge functions e0, e1, e2 and their sum S, each
@@ -479,10 +478,10 @@ def _class_order(cls: torch.Tensor) -> torch.Tensor:
     return torch.argsort(cls, stable=True)
 
 
-def _merge_rare(order: torch.Tensor, counts: list, pixels: int | None = None):
+def _merge_rare(order: torch.Tensor, counts: list, pixels: int):
     """Fold the dense classes with fewer than :data:`MIN_DENSE_CANDIDATES` candidates (on CUDA
-    :data:`MIN_DENSE_CANDIDATES_CUDA`, see :func:`_fold_thresholds`) into others: their per-call
-    overhead would outweigh their tests.
+    up to :data:`MIN_DENSE_CANDIDATES_CUDA` for a z-buffer of ``pixels``, see
+    :func:`_fold_thresholds`) into others: their per-call overhead would outweigh their tests.
 
     ``order`` lists triangles sorted by class (class sizes ``counts``). A class's blocks can test
     any box they contain (a block past a triangle's box tests nothing there). A rare class goes
