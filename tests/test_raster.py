@@ -778,3 +778,55 @@ def test_rare_classes_fold_as_the_rule_says(seed):
     assert got.tolist() == want and new == want_new and sum(new) == kept
     if seed == 0:  # (the case is what it says: all drawn with the 2x2 class, crossings last)
         assert new[9] == 10 and new[_CROSS] == 1 and sum(new) == 11
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_candidate_tests_draw_what_every_threshold_and_the_depth_range_allow(dtype):
+    """The rasterizer's candidate tests (dense blocks and pixel by pixel) skip the sum's threshold
+    ``S > thr_3`` (see raster._EDGE_THR); its z-buffer is still, bit for bit, that of testing every
+    (triangle, pixel centre) pair with all four thresholds and the depth range, brute force from
+    the same set-up records: triangles small and large, of both orientations, degenerate (three
+    equal corners, or in a line), wholly behind the near plane, crossing it, behind the eye, with a
+    corner at infinity or NaN, past the image."""
+    from texrelief import raster as R
+    h, w = 37, 53
+    g = torch.Generator().manual_seed(23)
+    n = 3000
+    tri = torch.empty(n, 3, 3, dtype=dtype)
+    tri[..., 2] = torch.rand(n, 3, generator=g, dtype=dtype) * 6 + 0.02  # w: in front
+    centre = torch.rand(n, 1, 2, generator=g, dtype=dtype) * 2.6 - 1.3  # (some past the image)
+    size = torch.where(torch.rand(n, 1, 1, generator=g) < 0.9, 0.04, 0.8).to(dtype)  # small and large
+    tri[..., :2] = (centre + size * (torch.rand(n, 3, 2, generator=g, dtype=dtype) - 0.5)) * tri[..., 2:]
+    tri[:40] = tri[:40, :1]  # three equal corners
+    tri[40:80, 2] = (tri[40:80, 0] + tri[40:80, 1]) / 2  # a corner halfway between the others: in a line
+    tri[80:200, :, 2] = torch.rand(120, 3, generator=g, dtype=dtype) * 0.009  # behind the near plane
+    tri[200:300, :, 2] *= -1  # behind the eye
+    tri[300:500, 0, 2] = -tri[300:500, 0, 2]  # crossing the near plane, a corner behind the eye
+    tri[520:800, 0] *= 0.006 / tri[520:800, 0, 2:]  # crossing it, a corner (on screen) between the eye and it
+    tri[500:510, 1, 0] = float("inf")
+    tri[510:520, 2, 1] = float("nan")
+    view = torch.randint(0, 2, (n,), generator=g)
+    tid = torch.arange(n)
+    zbuf = R.new_zbuffer(2, h, w)
+    R.rasterize_triangles(tri, view, tid, h, w, zbuf)
+    # brute force: the records of rasterize_triangles' set-up, every pixel of both views
+    p = tri.permute(2, 1, 0).contiguous()
+    vrec = R._vertex_records(p[0], p[1], p[2], h, w)
+    rec, _ = R._setup(vrec[:, 0], vrec[:, 1], vrec[:, 2], view, tid, h, w)
+    rows, cols = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    px, py = R.pixel_centre_ndc(cols.reshape(-1, 1), rows.reshape(-1, 1), w, h, dtype)  # (HW, 1)
+    e = torch.stack([R._edge_values(rec[k], rec[4 + k], rec[8 + k], px, py) for k in range(4)])  # (4, HW, n)
+    depth = (rec[R._ADET] / e[3]).to(torch.float32)
+    drawn = (e > rec[R._THR, None]).all(0) & (depth >= 0.01) & (depth <= 100.0)  # (HW, n)
+    # SCENE.md's key: the depth's float32 bits above the id, nearest first
+    keys = torch.where(drawn, (depth.view(torch.int32).to(torch.int64) << 32) | tid, R.EMPTY)
+    want = torch.full((2, h * w), R.EMPTY, dtype=torch.int64)
+    for v in range(2):
+        want[v] = keys[:, view == v].amin(1)
+    got = zbuf.view(2, h * w)
+    not_ok = rec[R._THR.stop - 1] == float("inf")
+    assert not_ok[:40].all() and not_ok[80:300].all() and not_ok[40:80].any()  # (the cases are there)
+    assert (got != R.EMPTY).sum() > 500
+    # (pairs that only the depth range turns away are there: the ones in front of the near plane)
+    assert ((e[:3] > rec[R._EDGE_THR, None]).all(0) & (depth < 0.01)).sum() > 20
+    assert torch.equal(got, want)

@@ -275,6 +275,13 @@ def _fold_thresholds(device, pixels: int) -> tuple:
 # a * x + (b * y + c) in NDC (sign-normalised: covered <=> every e_k > thr_k and S > 0), then
 # |det| (depth = |det| / S)
 _A, _B, _C, _THR, _ADET = slice(0, 4), slice(4, 8), slice(8, 12), slice(12, 16), 16
+#: the rows of the edges' thresholds alone. The candidate tests skip the sum's, ``S > thr_3``:
+#: the depth test (``NEAR <= |det| / S <= FAR``, :func:`_keys`) decides the same. A triangle that
+#: reaches the tests is ok or has ``|det|`` 0 or not finite (triangles wholly behind the near
+#: plane are dropped with their class): ok, ``thr_3 = 0`` and ``|det| > 0``, so a depth >= NEAR > 0
+#: means S > 0 (S = +-0 gives an infinite depth); not ok, ``thr_3 = +inf`` and the depth is 0, an
+#: infinity or NaN, which no depth test passes. One comparison and one ``&`` fewer per candidate
+_EDGE_THR = slice(12, 15)
 _TREC = 17
 # rows of the integer record: recorded id, first pixel of the box in the z-buffer, box rows/cols
 _TID, _PIX, _R0, _C0, _NR, _NC = range(6)
@@ -679,8 +686,8 @@ def _dense_keys(rec, box, ids, bh: int, bw: int, h: int, w: int, size: int):
     # a block past the box may run past the image: those candidates are EMPTY, any index will do
     pix = (ids[_PIX] + off).clamp_(max=size - 1)
     e = byc[:, :, None] + ax[:, None]  # (4, bh, bw, K): _edge_values, separably
-    gt = e > rec[_THR, None, None]
-    inside = gt[0] & gt[1] & gt[2] & gt[3]  # (bh, bw, K)
+    gt = e[:3] > rec[_EDGE_THR, None, None]  # (the sum's test is the depth's: see _EDGE_THR)
+    inside = gt[0] & gt[1] & gt[2]  # (bh, bw, K)
     # ax and byc are returned too: compiled, Inductor then stores them once and its loop over the
     # candidates reads them, instead of recomputing the pixel centres for each candidate and edge
     # (1.3x on these candidate tests, 0.5 ms per view of the default scene on one thread)
@@ -693,10 +700,10 @@ def _large_keys(rec, irec, k, rows, cols, h: int, w: int):
     px, py = pixel_centre_ndc(cols, rows, w, h, rec.dtype, 0.0, 0.0)  # (literals: see _front)
     r = rec.index_select(1, k)
     e = _edge_values(r[_A], r[_B], r[_C], px, py)  # (4, N)
-    gt = e > r[_THR]
+    gt = e[:3] > r[_EDGE_THR]  # (see _EDGE_THR)
     ir = irec.index_select(1, k)
     return (ir[_PIX] - ir[_R0] * w - ir[_C0] + rows * w + cols,
-            _keys(r[_ADET] / e[3], ir[_TID], gt[0] & gt[1] & gt[2] & gt[3]))
+            _keys(r[_ADET] / e[3], ir[_TID], gt[0] & gt[1] & gt[2]))
 
 
 def _rasterize_large(rec, irec, h: int, w: int, zbuf: torch.Tensor, candidate_chunk: int) -> None:
