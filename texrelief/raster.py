@@ -36,7 +36,7 @@ from .grid import Heightfield, lattice_block, lattice_clip_planar
 EMPTY = torch.iinfo(torch.int64).max
 #: candidate (triangle, pixel) pairs processed at once (on a CPU: a dense call's working set in cache)
 CANDIDATE_CHUNK = 1 << 18
-#: the most on CUDA, where every dense call is 33 kernels whatever its size (a few microseconds
+#: the most on CUDA, where every dense call is 32 kernels whatever its size (a few microseconds
 #: of launch each, more than the GPU spends on 2**18 candidates), and no more than half the
 #: z-buffer's pixels (a dense call's working set, ~64 bytes a candidate, stays within the chunk's
 #: share of the memory estimate, ``render._WORK_FLOATS``): a 256-view chunk of the default scene
@@ -248,7 +248,7 @@ MIN_DENSE_CANDIDATES = 1 << 13
 #: where that leaves no box to draw pixel by pixel (whose call costs ~0.35 ms of fixed overhead
 #: eager, the time of ~18,000 dense candidates)
 ROOMY_FOLD_CANDIDATES = 2 * MIN_DENSE_CANDIDATES
-#: the most on CUDA (see :func:`_fold_thresholds`), where a dense call's 33 kernels cost
+#: the most on CUDA (see :func:`_fold_thresholds`), where a dense call's 32 kernels cost
 #: ~0.2 ms of launches, the time the GPU takes for tens of millions of candidates: rarer, a class is
 #: drawn with a roomier one. A 256-view call of the default scene (2**24 pixels, one chunk): 28
 #: dense calls at 1.23x the candidates, not 332 (with the sizes of 2026-12-23: chunks of 2**22
