@@ -14,7 +14,7 @@ working set in cache (16 views, two threads: x1.006, x1.000, x1.315, x1.325).
 On CUDA every call of the rasterizer is a few dozen kernels whatever its size, so its sizes are
 larger there (2026-12-25: chunks of 2**24 pixels, 2**22 candidates, blocks of 2**23 triangles,
 rare classes folded below 2**19 candidates, raster.MIN_DENSE_CANDIDATES_CUDA): a 256-view call
-of the default scene is 3,398 ATen operations, 29,201 with the sizes before (counted on
+of the default scene is 3,368 ATen operations, 29,201 with the sizes before (counted on
 tests/fake_cuda.py's emulated GPU). The variants there: those sizes before ("2026-12-23 sizes",
 untimed on a GPU when replaced), and the views' chunks, the candidate chunk and the folding
 threshold each a quarter of the defaults (whether the defaults went further than pays).

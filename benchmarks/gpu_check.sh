@@ -99,7 +99,7 @@ if '$DEV' == 'cuda': print(torch.cuda.get_device_name(0), torch.cuda.get_device_
       tests/test_raster.py tests/test_against_reference.py tests/test_antialias.py tests/test_beyond.py \
       tests/test_lazy_heights.py --device "$DEV"
   # the sizes a render is cut into, on the GPU: the defaults (2026-12-25, sized for fewer launches:
-  # a 256-view call 1,836 kernels, counted on tests/fake_cuda.py's GPU) against those before (14,026)
+  # a 256-view call 1,806 kernels, counted on tests/fake_cuda.py's GPU) against those before (14,026)
   # and against a quarter of the views' chunks, the candidate chunk, the folding threshold
   step "chunk sizes A/B, $CHUNK_VIEWS views" 60 python3 benchmarks/chunk_sizes.py --device "$DEV" \
       --views "$CHUNK_VIEWS" --rounds "$((ROUNDS > 5 ? 5 : ROUNDS))"

@@ -9,8 +9,8 @@ the kernels it launched and the GPU's time in them: where that time is a small p
 time, the call is bound by launches on the host, and fewer, larger kernels (the CUDA chunk sizes,
 raster.MIN_DENSE_CANDIDATES_CUDA; ``benchmarks/chunk_sizes.py``) or compiling (``--compile``) pay;
 where it is most of it, the kernels themselves are the cost. tests/fake_cuda.py counts the same
-calls' operations on an emulated GPU (1,836 kernels a 256-view call of the default scene, from
-3,398 operations with the views), which this checks on a real one.
+calls' operations on an emulated GPU (1,806 kernels a 256-view call of the default scene, from
+3,368 operations with the views), which this checks on a real one.
 """
 import argparse
 import os

@@ -781,7 +781,7 @@ def test_rare_classes_fold_as_the_rule_says(seed):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_candidate_tests_draw_what_every_threshold_and_the_depth_range_allow(dtype):
+def test_candidate_tests_draw_what_every_threshold_and_the_depth_range_allow(dtype, device):
     """The rasterizer's candidate tests (dense blocks and pixel by pixel) skip the sum's threshold
     ``S > thr_3`` (see raster._EDGE_THR); its z-buffer is still, bit for bit, that of testing every
     (triangle, pixel centre) pair with all four thresholds and the depth range, brute force from
@@ -807,8 +807,8 @@ def test_candidate_tests_draw_what_every_threshold_and_the_depth_range_allow(dty
     tri[510:520, 2, 1] = float("nan")
     view = torch.randint(0, 2, (n,), generator=g)
     tid = torch.arange(n)
-    zbuf = R.new_zbuffer(2, h, w)
-    R.rasterize_triangles(tri, view, tid, h, w, zbuf)
+    zbuf = R.new_zbuffer(2, h, w, device)
+    R.rasterize_triangles(tri.to(device), view.to(device), tid.to(device), h, w, zbuf)
     # brute force: the records of rasterize_triangles' set-up, every pixel of both views
     p = tri.permute(2, 1, 0).contiguous()
     vrec = R._vertex_records(p[0], p[1], p[2], h, w)
@@ -823,7 +823,7 @@ def test_candidate_tests_draw_what_every_threshold_and_the_depth_range_allow(dty
     want = torch.full((2, h * w), R.EMPTY, dtype=torch.int64)
     for v in range(2):
         want[v] = keys[:, view == v].amin(1)
-    got = zbuf.view(2, h * w)
+    got = zbuf.view(2, h * w).cpu()
     not_ok = rec[R._THR.stop - 1] == float("inf")
     assert not_ok[:40].all() and not_ok[80:300].all() and not_ok[40:80].any()  # (the cases are there)
     assert (got != R.EMPTY).sum() > 500

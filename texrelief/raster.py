@@ -253,8 +253,8 @@ ROOMY_FOLD_CANDIDATES = 2 * MIN_DENSE_CANDIDATES
 #: drawn with a roomier one. A 256-view call of the default scene (2**24 pixels, one chunk): 28
 #: dense calls at 1.23x the candidates, not 332 (with the sizes of 2026-12-23: chunks of 2**22
 #: pixels, blocks of 2**20 triangles, 2**18 candidates a call, this threshold 2**13). Kernels of
-#: that call, counted on tests/fake_cuda.py's emulated GPU: 1,836, not 14,026 (ATen operations,
-#: views included: 3,398, not 29,201); of the 1000x1000 grid, 4 views at 512x512: 2,385 operations,
+#: that call, counted on tests/fake_cuda.py's emulated GPU: 1,806, not 14,026 (ATen operations,
+#: views included: 3,368, not 29,201); of the 1000x1000 grid, 4 views at 512x512: 2,385 operations,
 #: not 4,085. Not yet timed on a GPU (``benchmarks/chunk_sizes.py --device cuda``, a step of
 #: ``benchmarks/gpu_check.sh``, times these sizes against those before)
 MIN_DENSE_CANDIDATES_CUDA = 1 << 19

@@ -37,7 +37,7 @@ ANISOTROPY = 8
 #: :data:`CHUNK_WORKERS_MIN_CHUNKS`): the wider chunks are for compiled renders and gradients
 PIXELS_PER_CHUNK = 1 << 18
 #: On CUDA, 256 views at 256x256: a chunk's kernels hardly grow with its views (each is a few
-#: microseconds of launch): a 256-view call of the default scene launches 1,836 (14,026 in chunks
+#: microseconds of launch): a 256-view call of the default scene launches 1,806 (14,026 in chunks
 #: of 64 views, 2**22 pixels; see raster.MIN_DENSE_CANDIDATES_CUDA), at a peak of 1.5x its
 #: returned buffers (1.66 GB for 1.10; 1.1x before), both on tests/fake_cuda.py's emulated GPU
 PIXELS_PER_CHUNK_CUDA = 1 << 24
