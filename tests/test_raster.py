@@ -787,9 +787,10 @@ def test_candidate_tests_draw_what_every_threshold_and_the_depth_range_allow(dty
     (triangle, pixel centre) pair with all four thresholds and the depth range, brute force from
     the same set-up records: triangles small and large, of both orientations, degenerate (three
     equal corners, or in a line), wholly behind the near plane, crossing it, behind the eye, with a
-    corner at infinity or NaN, past the image."""
+    corner at infinity or NaN, past the image, and with corners on pixel centres (edges through
+    centres: the tie rule decides those)."""
     from texrelief import raster as R
-    h, w = 37, 53
+    h, w = 32, 64  # (powers of two: pixel centres exact in NDC)
     g = torch.Generator().manual_seed(23)
     n = 3000
     tri = torch.empty(n, 3, 3, dtype=dtype)
@@ -805,6 +806,12 @@ def test_candidate_tests_draw_what_every_threshold_and_the_depth_range_allow(dty
     tri[520:800, 0] *= 0.006 / tri[520:800, 0, 2:]  # crossing it, a corner (on screen) between the eye and it
     tri[500:510, 1, 0] = float("inf")
     tri[510:520, 2, 1] = float("nan")
+    # corners on pixel centres, w 1 or 2 (exact): edges along rows, columns and diagonals of centres
+    corner = torch.randint(0, 60, (200, 1, 2), generator=g) + torch.randint(-4, 5, (200, 3, 2), generator=g)
+    tri[800:1000, :, 0] = (2 * corner[..., 0] + 1).to(dtype) / w - 1
+    tri[800:1000, :, 1] = 1 - (2 * corner[..., 1] + 1).to(dtype) / h
+    tri[800:1000, :, 2] = torch.randint(1, 3, (200, 1), generator=g).to(dtype)
+    tri[800:1000, :, :2] *= tri[800:1000, :, 2:]
     view = torch.randint(0, 2, (n,), generator=g)
     tid = torch.arange(n)
     zbuf = R.new_zbuffer(2, h, w, device)
@@ -829,4 +836,6 @@ def test_candidate_tests_draw_what_every_threshold_and_the_depth_range_allow(dty
     assert (got != R.EMPTY).sum() > 500
     # (pairs that only the depth range turns away are there: the ones in front of the near plane)
     assert ((e[:3] > rec[R._EDGE_THR, None]).all(0) & (depth < 0.01)).sum() > 20
+    # (and centres on an edge, covered by the tie rule alone)
+    assert (drawn & (e[:3] == 0).any(0)).sum() > 50
     assert torch.equal(got, want)
