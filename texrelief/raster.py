@@ -281,7 +281,7 @@ _A, _B, _C, _THR, _ADET = slice(0, 4), slice(4, 8), slice(8, 12), slice(12, 16),
 #: plane are dropped with their class): ok, ``thr_3 = 0`` and ``|det| > 0``, so a depth >= NEAR > 0
 #: means S > 0 (S = +-0 gives an infinite depth); not ok, ``thr_3 = +inf`` and the depth is 0, an
 #: infinity or NaN, which no depth test passes. One comparison and one ``&`` fewer per candidate
-_EDGE_THR = slice(12, 15)
+_EDGE_THR = slice(_THR.start, _THR.stop - 1)
 _TREC = 17
 # rows of the integer record: recorded id, first pixel of the box in the z-buffer, box rows/cols
 _TID, _PIX, _R0, _C0, _NR, _NC = range(6)
